@@ -1,0 +1,393 @@
+"""The two physics backends behind the Fetch env API: MJX (on device) and C MuJoCo (host callback).
+
+Both implement the same three operations, so obs, reward, goal sampling and reset logic live once
+in :mod:`envs.base`:
+
+* ``reset(object_xy)`` — gymnasium's ``_reset_sim``: ``mj_resetData``, the env-setup snapshot's
+  time/qpos/qvel, the object's xy, a forward pass;
+* ``step(physics, action)`` — ``_set_action`` + ``n_substeps`` ``mj_step`` + ``_step_callback``;
+* both return ``(physics, Sensors)``, where :class:`Sensors` are the raw quantities gymnasium's
+  ``generate_mujoco_observations`` reads, taken from the data in the same (sometimes stale) state
+  gymnasium reads them in: after ``mj_step`` the kinematics are those computed at the start of the
+  last substep, and only the block-gripper callback refreshes them with a forward pass.
+
+Why two backends: on a 2-core CPU MJX costs ~12-20 ms per ``mj_step`` (the step is ~1,170 fused
+ops, overhead-bound), C MuJoCo ~18 us. MJX is for the GPU, C MuJoCo for CPU work and for parity
+against gymnasium: run on the ``original`` model it reproduces gymnasium's trajectories to the bit,
+because its physics state crosses into JAX as the raw bits of the float64 ``mjSTATE_INTEGRATION``
+vector (a uint32 array), never rounded to float32.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import queue
+from collections.abc import Iterator
+from typing import Any, Protocol
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+
+from envs.model import ModelIndex, Snapshot
+from envs.tasks import TaskSpec
+
+BACKENDS: tuple[str, ...] = ("mjx", "mujoco")
+
+# The fixed end-effector orientation gymnasium adds to the gripper quaternion every step.
+_ROT_CTRL = (1.0, 0.0, 1.0, 0.0)
+_POS_SCALE = 0.05
+
+
+@struct.dataclass
+class Sensors:
+    """What gymnasium's Fetch reads off MjData to build an observation (world frame, unscaled)."""
+
+    grip_pos: jax.Array  # [3] site robot0:grip xpos
+    grip_velp: jax.Array  # [3] jacp(grip) @ qvel
+    object_pos: jax.Array  # [3] site object0 xpos (zeros for Reach)
+    object_xmat: jax.Array  # [3, 3] site object0 xmat (identity for Reach)
+    object_velp: jax.Array  # [3] jacp(object0) @ qvel
+    object_velr: jax.Array  # [3] jacr(object0) @ qvel
+    finger_qpos: jax.Array  # [2] the last two robot joints' qpos (r, l fingers)
+    finger_qvel: jax.Array  # [2]
+
+
+def fetch_control(xp: Any, action, gripper_xpos, gripper_xquat, actuator_qpos, block_gripper: bool):
+    """gymnasium's ``_set_action`` + ``ctrl_set_action`` + ``mocap_set_action`` for one env.
+
+    Written once over an array module (``numpy`` on the host, ``jax.numpy`` on device) so both
+    backends apply literally the same arithmetic. ``action`` is already clipped to [-1, 1].
+    ``actuator_qpos`` [nu] is the qpos of each actuator's joint (PickAndPlace's two finger
+    position actuators, in actuator order; empty for the other tasks).
+    Returns (mocap_pos [3], mocap_quat [4] (unnormalised, as gymnasium leaves it), ctrl [nu]).
+    """
+    pos_ctrl = action[:3] * xp.asarray(_POS_SCALE, dtype=action.dtype)
+    nu = actuator_qpos.shape[0]
+    gripper_ctrl = xp.stack([action[3]] * nu) if nu else xp.zeros((0,), action.dtype)
+    if block_gripper:
+        gripper_ctrl = xp.zeros_like(gripper_ctrl)
+    mocap_pos = gripper_xpos + pos_ctrl
+    mocap_quat = gripper_xquat + xp.asarray(_ROT_CTRL, dtype=gripper_xquat.dtype)
+    ctrl = actuator_qpos + gripper_ctrl  # position actuators: target relative to current qpos
+    return mocap_pos, mocap_quat, ctrl
+
+
+class Physics(Protocol):
+    """A physics backend; ``physics`` values are pytrees that jit/vmap/scan."""
+
+    name: str
+
+    def reset(self, object_xy: jax.Array) -> tuple[Any, Sensors]: ...
+
+    def step(self, physics: Any, action: jax.Array) -> tuple[Any, Sensors]: ...
+
+    def to_mjdata(self, physics: Any) -> mujoco.MjData: ...
+
+    def from_mjdata(self, data: mujoco.MjData) -> Any: ...
+
+
+def host_sensors(
+    model: mujoco.MjModel, index: ModelIndex, has_object: bool, data: mujoco.MjData
+) -> tuple[np.ndarray, ...]:
+    """The :class:`Sensors` fields read off a C MjData, in float64, in field order."""
+    jacp = np.zeros((3, model.nv))
+    jacr = np.zeros((3, model.nv))
+    mujoco.mj_jacSite(model, data, jacp, None, index.grip_site)
+    grip_velp = jacp @ data.qvel
+    if has_object:
+        mujoco.mj_jacSite(model, data, jacp, jacr, index.object_site)
+        obj = (
+            data.site_xpos[index.object_site].copy(),
+            data.site_xmat[index.object_site].reshape(3, 3).copy(),
+            jacp @ data.qvel,
+            jacr @ data.qvel,
+        )
+    else:
+        obj = (np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3))
+    f, fd = list(index.finger_qpos_adr), list(index.finger_dof_adr)
+    return (
+        data.site_xpos[index.grip_site].copy(),
+        grip_velp,
+        *obj,
+        data.qpos[f].copy(),
+        data.qvel[fd].copy(),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# MJX backend
+# --------------------------------------------------------------------------------------------
+
+
+class MjxPhysics:
+    """MJX on device. ``physics`` is an ``mjx.Data``."""
+
+    name = "mjx"
+
+    def __init__(self, model: mujoco.MjModel, task: TaskSpec, index: ModelIndex, snapshot: Snapshot):
+        from mujoco import mjx
+
+        self._mjx = mjx
+        self.model = model
+        self.task = task
+        self.index = index
+        self.snapshot = snapshot
+        self.mx = mjx.put_model(model)
+        # mj_resetData's defaults, built once on the host; reset() only overwrites a few fields.
+        self._reset_template = mjx.make_data(self.mx)
+        self._fingers = np.asarray(index.finger_qpos_adr)
+        self._finger_dofs = np.asarray(index.finger_dof_adr)
+        self._actuator_qpos = np.asarray(index.actuator_qpos_adr, dtype=np.int32)
+
+    def _sensors(self, d) -> Sensors:
+        from mujoco.mjx._src import support
+
+        idx = self.index
+        grip_pos = d.site_xpos[idx.grip_site]
+        jacp, _ = support.jac(self.mx, d, grip_pos, idx.grip_site_body)
+        grip_velp = jacp.T @ d.qvel
+        if self.task.has_object:
+            obj_pos = d.site_xpos[idx.object_site]
+            ojacp, ojacr = support.jac(self.mx, d, obj_pos, idx.object_site_body)
+            obj_xmat = d.site_xmat[idx.object_site]
+            obj_velp, obj_velr = ojacp.T @ d.qvel, ojacr.T @ d.qvel
+        else:
+            obj_pos = obj_velp = obj_velr = jnp.zeros(3, d.qpos.dtype)
+            obj_xmat = jnp.eye(3, dtype=d.qpos.dtype)
+        return Sensors(
+            grip_pos=grip_pos,
+            grip_velp=grip_velp,
+            object_pos=obj_pos,
+            object_xmat=obj_xmat,
+            object_velp=obj_velp,
+            object_velr=obj_velr,
+            finger_qpos=d.qpos[self._fingers],
+            finger_qvel=d.qvel[self._finger_dofs],
+        )
+
+    def _refresh_kinematics(self, d):
+        # What the obs needs from mj_forward: positions, frames and cdof (for site Jacobians).
+        # The next mjx.step recomputes everything else from qpos/qvel/warmstart, so a full forward
+        # (collision + constraint solve) here would only cost time.
+        mjx = self._mjx
+        d = mjx.kinematics(self.mx, d)
+        return mjx.com_pos(self.mx, d)
+
+    def reset(self, object_xy: jax.Array) -> tuple[Any, Sensors]:
+        snap, dtype = self.snapshot, self._reset_template.qpos.dtype
+        qpos = jnp.asarray(snap.qpos, dtype)
+        if self.task.has_object:
+            a = self.index.object_qpos_adr
+            qpos = qpos.at[a : a + 2].set(object_xy.astype(dtype))
+        d = self._reset_template.replace(
+            time=jnp.asarray(snap.time, dtype),
+            qpos=qpos,
+            qvel=jnp.asarray(snap.qvel, dtype),
+        )
+        d = self._refresh_kinematics(d)
+        return d, self._sensors(d)
+
+    def step(self, physics: Any, action: jax.Array) -> tuple[Any, Sensors]:
+        d = physics
+        idx = self.index
+        mocap_pos, mocap_quat, ctrl = fetch_control(
+            jnp,
+            action,
+            d.xpos[idx.gripper_body],
+            d.xquat[idx.gripper_body],
+            d.qpos[self._actuator_qpos],
+            self.task.block_gripper,
+        )
+        d = d.replace(
+            mocap_pos=d.mocap_pos.at[idx.mocap_id].set(mocap_pos),
+            mocap_quat=d.mocap_quat.at[idx.mocap_id].set(mocap_quat),
+            ctrl=ctrl.astype(d.ctrl.dtype),
+        )
+        d = jax.lax.fori_loop(0, self.task.n_substeps, lambda _, x: self._mjx.step(self.mx, x), d)
+        if self.task.block_gripper:
+            d = d.replace(qpos=d.qpos.at[self._fingers].set(0.0))
+            d = self._refresh_kinematics(d)
+        return d, self._sensors(d)
+
+    def to_mjdata(self, physics: Any) -> mujoco.MjData:
+        data = mujoco.MjData(self.model)
+        self._mjx.get_data_into(data, self.model, jax.device_get(physics))
+        return data
+
+    def from_mjdata(self, data: mujoco.MjData) -> Any:
+        return self._mjx.put_data(self.model, data)
+
+
+# --------------------------------------------------------------------------------------------
+# C MuJoCo backend (host callback)
+# --------------------------------------------------------------------------------------------
+
+_STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+def _state_to_bits(state: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(state, dtype=np.float64).view(np.uint32)
+
+
+def _bits_to_state(bits: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(bits, dtype=np.uint32).view(np.float64)
+
+
+class MujocoPhysics:
+    """C MuJoCo through ``jax.pure_callback``.
+
+    ``physics`` is uint32[2 * (state_size + 7)]: the bits of the float64 ``mjSTATE_INTEGRATION``
+    vector followed by the gripper body's xpos and xquat as the data held them when the step ended
+    (the next ``mocap_set_action`` reads those, and after ``mj_step`` without a callback forward
+    they are the kinematics of the last substep's start, which the state vector cannot recreate).
+    Nothing is rounded between steps."""
+
+    name = "mujoco"
+
+    def __init__(self, model: mujoco.MjModel, task: TaskSpec, index: ModelIndex, snapshot: Snapshot):
+        self.model = model
+        self.task = task
+        self.index = index
+        self.snapshot = snapshot
+        self.state_size = int(mujoco.mj_stateSize(model, _STATE_SPEC))
+        self.physics_size = self.state_size + 7
+        # A pool rather than threading.local: XLA runs callbacks on its own (non-Python) threads,
+        # which get a fresh Python thread state per call, and freeing an MjData held in that
+        # state's thread-locals at PyGILState_Release segfaulted.
+        self._pool: queue.SimpleQueue[mujoco.MjData] = queue.SimpleQueue()
+
+    # ---- host side ------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def _data(self) -> Iterator[mujoco.MjData]:
+        try:
+            data = self._pool.get_nowait()
+        except queue.Empty:
+            data = mujoco.MjData(self.model)
+        try:
+            yield data
+        finally:
+            self._pool.put(data)
+
+    def _host_sensors(self, data: mujoco.MjData) -> tuple[np.ndarray, ...]:
+        return host_sensors(self.model, self.index, self.task.has_object, data)
+
+    def _host_reset(self, object_xy: np.ndarray):
+        with self._data() as data:
+            return self._host_reset_into(data, object_xy)
+
+    def _host_reset_into(self, data: mujoco.MjData, object_xy: np.ndarray):
+        xy = np.asarray(object_xy).reshape(-1, 2)
+        m, snap = self.model, self.snapshot
+        out_state = np.empty((xy.shape[0], self.physics_size))
+        out_sensors = [[] for _ in range(8)]
+        for b in range(xy.shape[0]):
+            mujoco.mj_resetData(m, data)
+            data.time = snap.time
+            data.qpos[:] = snap.qpos
+            data.qvel[:] = snap.qvel
+            if self.task.has_object:
+                a = self.index.object_qpos_adr
+                data.qpos[a : a + 2] = xy[b].astype(np.float64)
+            mujoco.mj_forward(m, data)
+            self._save(data, out_state[b])
+            for i, s in enumerate(self._host_sensors(data)):
+                out_sensors[i].append(s)
+        return self._pack(np.shape(object_xy)[:-1], out_state, out_sensors)
+
+    def _save(self, data: mujoco.MjData, out: np.ndarray) -> None:
+        mujoco.mj_getState(self.model, data, out[: self.state_size], _STATE_SPEC)
+        g = self.index.gripper_body
+        out[self.state_size : self.state_size + 3] = data.xpos[g]
+        out[self.state_size + 3 :] = data.xquat[g]
+
+    def _host_step(self, bits: np.ndarray, action: np.ndarray):
+        with self._data() as data:
+            return self._host_step_into(data, bits, action)
+
+    def _host_step_into(self, data: mujoco.MjData, bits: np.ndarray, action: np.ndarray):
+        lead = np.shape(action)[:-1]
+        states = _bits_to_state(np.asarray(bits).reshape(-1, 2 * self.physics_size))
+        actions = np.asarray(action, dtype=np.float32).reshape(-1, 4)
+        m, idx = self.model, self.index
+        f = list(idx.finger_qpos_adr)
+        act_qpos = list(idx.actuator_qpos_adr)
+        out_state = np.empty_like(states)
+        out_sensors = [[] for _ in range(8)]
+        for b in range(states.shape[0]):
+            mujoco.mj_setState(m, data, states[b, : self.state_size], _STATE_SPEC)
+            ns = self.state_size
+            mocap_pos, mocap_quat, ctrl = fetch_control(
+                np,
+                actions[b],
+                states[b, ns : ns + 3],
+                states[b, ns + 3 :],
+                data.qpos[act_qpos].copy(),
+                self.task.block_gripper,
+            )
+            if m.nu:
+                data.ctrl[:] = ctrl
+            data.mocap_pos[idx.mocap_id] = mocap_pos
+            data.mocap_quat[idx.mocap_id] = mocap_quat
+            mujoco.mj_step(m, data, nstep=self.task.n_substeps)
+            if self.task.block_gripper:
+                data.qpos[f] = 0.0
+                mujoco.mj_forward(m, data)
+            self._save(data, out_state[b])
+            for i, s in enumerate(self._host_sensors(data)):
+                out_sensors[i].append(s)
+        return self._pack(lead, out_state, out_sensors)
+
+    def _pack(self, lead: tuple[int, ...], states: np.ndarray, sensors: list[list[np.ndarray]]):
+        bits = _state_to_bits(states).reshape(*lead, 2 * self.physics_size)
+        arrays = [np.stack(s).astype(np.float32).reshape(*lead, *s[0].shape) for s in sensors]
+        return (bits, *arrays)
+
+    def _result_shapes(self, lead: tuple[int, ...]):
+        f32 = jnp.float32
+        shapes = [(3,), (3,), (3,), (3, 3), (3,), (3,), (2,), (2,)]
+        return (
+            jax.ShapeDtypeStruct((*lead, 2 * self.physics_size), jnp.uint32),
+            *[jax.ShapeDtypeStruct((*lead, *s), f32) for s in shapes],
+        )
+
+    # ---- jax side ---------------------------------------------------------------------------
+    def _unpack(self, out) -> tuple[jax.Array, Sensors]:
+        bits, *s = out
+        return bits, Sensors(*s)
+
+    def reset(self, object_xy: jax.Array) -> tuple[Any, Sensors]:
+        out = jax.pure_callback(
+            self._host_reset,
+            self._result_shapes(object_xy.shape[:-1]),
+            object_xy,
+            vmap_method="expand_dims",
+        )
+        return self._unpack(out)
+
+    def step(self, physics: Any, action: jax.Array) -> tuple[Any, Sensors]:
+        lead = action.shape[:-1]
+        out = jax.pure_callback(
+            self._host_step,
+            self._result_shapes(lead),
+            physics,
+            action,
+            vmap_method="broadcast_all",
+        )
+        return self._unpack(out)
+
+    def to_mjdata(self, physics: Any) -> mujoco.MjData:
+        """A fresh MjData holding this state, with a forward pass (for rendering / inspection)."""
+        data = mujoco.MjData(self.model)
+        state = _bits_to_state(np.asarray(physics))
+        mujoco.mj_setState(self.model, data, state[: self.state_size], _STATE_SPEC)
+        mujoco.mj_forward(self.model, data)
+        return data
+
+    def from_mjdata(self, data: mujoco.MjData) -> Any:
+        """The physics value of an MjData as it stands (its xpos/xquat taken as they are)."""
+        out = np.empty(self.physics_size)
+        self._save(data, out)
+        return jnp.asarray(_state_to_bits(out))

@@ -1,0 +1,130 @@
+"""Per-task constants of the four Fetch tasks, copied from gymnasium-robotics 1.4.2 (`Fetch*-v4`).
+
+Every number here is the value the corresponding `MujocoFetch*Env.__init__` passes to
+`MujocoFetchEnv`; `envs/parity.py` checks them against the installed package at run time, so a
+drift between this table and gymnasium-robotics is a test failure, not a silent change.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    """Static description of one Fetch task (all fields mirror gymnasium-robotics names)."""
+
+    name: str
+    """Registry name, e.g. ``"FetchPush"``; the gymnasium id is ``name + "-v4"``."""
+    xml_file: str
+    """Model file inside ``gymnasium_robotics/envs/assets/fetch``."""
+    has_object: bool
+    """Whether the scene holds ``object0`` (False only for Reach)."""
+    block_gripper: bool
+    """Fingers are held closed: gripper command ignored, finger qpos zeroed after every step."""
+    gripper_extra_height: float
+    """Added to the mocap target height during env setup."""
+    target_in_the_air: bool
+    """PickAndPlace: half of the goals are lifted by U(0, 0.45) m."""
+    target_offset: tuple[float, float, float]
+    """Added to sampled goals (Slide puts the goal 0.4 m further along x)."""
+    obj_range: float
+    """Half-width of the uniform object-xy distribution around the initial gripper xy."""
+    target_range: float
+    """Half-width of the uniform goal distribution around the initial gripper position."""
+    distance_threshold: float
+    """Success radius (m); sparse reward is -(d > threshold), is_success is d < threshold."""
+    initial_qpos: dict[str, tuple[float, ...]]
+    """Joint values set before the 10 warm-up steps of env setup."""
+    n_substeps: int = 20
+    """MuJoCo steps per env step (timestep 0.002 s -> dt 0.04 s)."""
+    max_episode_steps: int = 50
+    """Time limit; episodes end by truncation only."""
+
+    @property
+    def gym_id(self) -> str:
+        return f"{self.name}-v4"
+
+    @property
+    def observation_size(self) -> int:
+        return 25 if self.has_object else 10
+
+    @property
+    def target_offset_array(self) -> np.ndarray:
+        return np.asarray(self.target_offset, dtype=np.float64)
+
+
+_ROBOT_QPOS_PUSH_LIKE = {
+    "robot0:slide0": (0.405,),
+    "robot0:slide1": (0.48,),
+    "robot0:slide2": (0.0,),
+}
+
+FETCH_REACH = TaskSpec(
+    name="FetchReach",
+    xml_file="reach.xml",
+    has_object=False,
+    block_gripper=True,
+    gripper_extra_height=0.2,
+    target_in_the_air=True,
+    target_offset=(0.0, 0.0, 0.0),
+    obj_range=0.15,
+    target_range=0.15,
+    distance_threshold=0.05,
+    initial_qpos={
+        "robot0:slide0": (0.4049,),
+        "robot0:slide1": (0.48,),
+        "robot0:slide2": (0.0,),
+    },
+)
+
+FETCH_PUSH = TaskSpec(
+    name="FetchPush",
+    xml_file="push.xml",
+    has_object=True,
+    block_gripper=True,
+    gripper_extra_height=0.0,
+    target_in_the_air=False,
+    target_offset=(0.0, 0.0, 0.0),
+    obj_range=0.15,
+    target_range=0.15,
+    distance_threshold=0.05,
+    initial_qpos={**_ROBOT_QPOS_PUSH_LIKE, "object0:joint": (1.25, 0.53, 0.4, 1.0, 0.0, 0.0, 0.0)},
+)
+
+FETCH_PICK_AND_PLACE = TaskSpec(
+    name="FetchPickAndPlace",
+    xml_file="pick_and_place.xml",
+    has_object=True,
+    block_gripper=False,
+    gripper_extra_height=0.2,
+    target_in_the_air=True,
+    target_offset=(0.0, 0.0, 0.0),
+    obj_range=0.15,
+    target_range=0.15,
+    distance_threshold=0.05,
+    initial_qpos={**_ROBOT_QPOS_PUSH_LIKE, "object0:joint": (1.25, 0.53, 0.4, 1.0, 0.0, 0.0, 0.0)},
+)
+
+FETCH_SLIDE = TaskSpec(
+    name="FetchSlide",
+    xml_file="slide.xml",
+    has_object=True,
+    block_gripper=True,
+    gripper_extra_height=-0.02,
+    target_in_the_air=False,
+    target_offset=(0.4, 0.0, 0.0),
+    obj_range=0.1,
+    target_range=0.3,
+    distance_threshold=0.05,
+    initial_qpos={
+        "robot0:slide0": (0.05,),
+        "robot0:slide1": (0.48,),
+        "robot0:slide2": (0.0,),
+        "object0:joint": (1.7, 1.1, 0.41, 1.0, 0.0, 0.0, 0.0),
+    },
+)
+
+TASKS: dict[str, TaskSpec] = {t.name: t for t in (FETCH_REACH, FETCH_PUSH, FETCH_PICK_AND_PLACE, FETCH_SLIDE)}

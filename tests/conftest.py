@@ -1,0 +1,33 @@
+"""Shared test setup: CPU JAX with a persistent compilation cache, and session-scoped envs so each
+compiled function is built once per test session."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+_CACHE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".jax_cache")
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+@pytest.fixture(scope="session")
+def make_env():
+    """Cached env factory: ``make_env("FetchPush", backend="mujoco")`` returns one shared env."""
+    import envs
+
+    cache: dict[tuple, object] = {}
+
+    def _make(name: str, **config):
+        key = (name, tuple(sorted(config.items())))
+        if key not in cache:
+            cache[key] = envs.make(name, **config)
+        return cache[key]
+
+    return _make
