@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib.util
 import math
 import os
 from typing import Literal
@@ -49,14 +50,21 @@ PUCK_PRISM_SIDES = 16
 
 
 def fetch_asset_dir() -> str:
-    """Folder of the Fetch XML files inside the installed gymnasium-robotics package."""
-    try:
-        import gymnasium_robotics
-    except ImportError as e:  # pragma: no cover - import guard
+    """Folder of the Fetch XML files inside the installed gymnasium-robotics package.
+
+    Located without importing the package (its ``__init__`` registers every env family and pulls
+    in PettingZoo), so a machine that carries only the package's asset folder works too.
+    """
+    spec = importlib.util.find_spec("gymnasium_robotics")
+    if spec is None or not spec.submodule_search_locations:
         raise ImportError(
             "gymnasium-robotics is needed for the Fetch assets: pip install gymnasium-robotics==1.4.2"
-        ) from e
-    return os.path.join(os.path.dirname(gymnasium_robotics.__file__), "envs", "assets", "fetch")
+        )
+    for root in spec.submodule_search_locations:
+        path = os.path.join(root, "envs", "assets", "fetch")
+        if os.path.isdir(path):
+            return path
+    raise FileNotFoundError(f"no envs/assets/fetch under {list(spec.submodule_search_locations)}")
 
 
 def _mesh_body_frame_vertices(model: mujoco.MjModel, geom_id: int) -> np.ndarray:

@@ -1,0 +1,202 @@
+"""Env throughput: env-steps/s of the vmapped Fetch envs over batch sizes, compile time apart.
+
+    python benchmarks/env_bench.py --tasks FetchPush --backend mjx --batches 1,256,4096,16384
+    python benchmarks/env_bench.py --solver-sweep 100/50,10/10,4/8,2/4 --sweep-batch 4096
+
+The solver sweep reports, per (iterations / line-search iterations) setting, throughput and what
+it costs in parity: gripper and object position error against the XML's own solver (Newton
+100/50) on identical resets and identical action sequences that push the object (the scripted
+controller's actions from the reference run), plus the scripted controller's success rate.
+Gymnasium's single-env speed is measured in the same run when gymnasium-robotics is installed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from benchmarks.common import block, write_result
+
+
+def throughput(env, batch: int, steps: int) -> dict[str, float]:
+    keys = jax.random.split(jax.random.key(0), batch)
+    reset = jax.jit(jax.vmap(env.reset))
+
+    @jax.jit
+    def run(states, actions):
+        def body(s, a):
+            s = jax.vmap(env.step)(s, a)
+            return s, s.reward
+
+        return jax.lax.scan(body, states, actions)
+
+    actions = jax.random.uniform(jax.random.key(1), (steps, batch, 4), minval=-1.0, maxval=1.0)
+    t0 = time.perf_counter()
+    states = block(reset(keys))
+    t_reset = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    out = block(run(states, actions))
+    t_first = time.perf_counter() - t0
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        out = block(run(out[0], actions))
+        times.append(time.perf_counter() - t0)
+    t = float(np.median(times))
+    return {
+        "batch": batch,
+        "steps": steps,
+        "reset_compile_s": t_reset,
+        "compile_plus_first_s": t_first,
+        "compile_s": max(0.0, t_first - t),
+        "seconds": t,
+        "env_steps_per_s": batch * steps / t,
+        "ms_per_vector_step": 1e3 * t / steps,
+    }
+
+
+def gymnasium_single_env(task: str, steps: int = 2000) -> float | None:
+    try:
+        import gymnasium as gym
+        import gymnasium_robotics
+    except ImportError:
+        return None
+    gym.register_envs(gymnasium_robotics)
+    env = gym.make(f"{task}-v4")
+    env.reset(seed=0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        if term or trunc:
+            env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
+def solver_sweep(task: str, settings: list[tuple[int, int]], batch: int, backend: str) -> list[dict]:
+    """Throughput and parity cost of solver settings (reference: the first setting)."""
+    try:
+        from envs import scripted
+    except ImportError:
+        scripted = None
+    results = []
+    ref_traj = None
+    ref_actions = None
+    keys = jax.random.split(jax.random.key(42), batch)
+    for iters, ls in settings:
+        env = envs.make(task, backend=backend, solver_iterations=iters, ls_iterations=ls)
+        reset = jax.jit(jax.vmap(env.reset))
+        states = block(reset(keys))
+        if ref_actions is None:
+            if scripted is not None:
+                policy = scripted.scripted_policy(task)
+                t0 = time.perf_counter()
+                actions, _, success = jax.jit(
+                    jax.vmap(lambda s: scripted.rollout(env, s, policy, env.max_episode_steps)[::2])
+                )(states)
+                block(actions)
+                ref_actions = jnp.swapaxes(actions, 0, 1)  # [T, B, 4]
+            else:
+                ref_actions = jax.random.uniform(
+                    jax.random.key(3), (env.max_episode_steps, batch, 4), minval=-1, maxval=1
+                )
+
+        @jax.jit
+        def run(s, acts):
+            def body(st, a):
+                st = jax.vmap(env.step)(st, a)
+                return st, (st.obs["observation"][:, :3], st.obs["achieved_goal"], st.info["is_success"])
+
+            return jax.lax.scan(body, s, acts)
+
+        t0 = time.perf_counter()
+        final, traj = block(run(states, ref_actions))
+        t_first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        block(run(states, ref_actions))
+        t = time.perf_counter() - t0
+        grip, obj, succ = (np.asarray(x) for x in traj)
+        row = {
+            "solver_iterations": iters,
+            "ls_iterations": ls,
+            "batch": batch,
+            "env_steps_per_s": batch * env.max_episode_steps / t,
+            "compile_s": max(0.0, t_first - t),
+            "final_success_replayed_actions": float(succ[-1].mean()),
+        }
+        if ref_traj is None:
+            ref_traj = (grip, obj)
+        else:
+            eg = np.linalg.norm(grip - ref_traj[0], axis=-1)
+            eo = np.linalg.norm(obj - ref_traj[1], axis=-1)
+            row.update(
+                grip_err_median_m=float(np.median(eg)),
+                grip_err_max_m=float(eg.max()),
+                obj_err_median_m=float(np.median(eo)),
+                obj_err_p95_m=float(np.percentile(eo, 95)),
+                obj_err_max_m=float(eo.max()),
+            )
+        if scripted is not None:
+            policy = scripted.scripted_policy(task)
+            _, _, success = jax.jit(
+                jax.vmap(lambda s: scripted.rollout(env, s, policy, env.max_episode_steps))
+            )(states)
+            row["scripted_success_closed_loop"] = float(np.asarray(success).mean())
+        results.append(row)
+        print(f"[sweep] {task} {iters}/{ls}: {row}", flush=True)
+    return results
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tasks", default="FetchReach,FetchPush,FetchPickAndPlace,FetchSlide")
+    ap.add_argument("--backend", default="auto")
+    ap.add_argument("--batches", default="1,16,256,1024,4096,16384")
+    ap.add_argument("--steps", type=int, default=20, help="vector steps timed per batch size")
+    ap.add_argument("--solver-sweep", default="", help="e.g. 100/50,10/10,4/8,2/4 (first = reference)")
+    ap.add_argument("--sweep-batch", type=int, default=4096)
+    ap.add_argument("--sweep-tasks", default="FetchPush,FetchSlide")
+    ap.add_argument("--out", default="benchmarks/results")
+    args = ap.parse_args()
+    tasks = [t for t in args.tasks.split(",") if t]
+    batches = [int(b) for b in args.batches.split(",") if b]
+    payload: dict = {"command": " ".join(sys.argv), "throughput": {}, "gymnasium_single_env_steps_per_s": {}}
+    for task in tasks:
+        env = envs.make(task, backend=args.backend)
+        payload["backend"] = env.config.backend
+        rows = []
+        for b in batches:
+            row = throughput(env, b, args.steps)
+            rows.append(row)
+            print(
+                f"[throughput] {task} {env.config.backend} batch {b:>6}: {row['env_steps_per_s']:>10,.0f} env-steps/s "
+                f"({row['ms_per_vector_step']:.2f} ms/vector step, compile {row['compile_s']:.1f}s)",
+                flush=True,
+            )
+        payload["throughput"][task] = rows
+        g = gymnasium_single_env(task)
+        payload["gymnasium_single_env_steps_per_s"][task] = g
+        if g:
+            print(
+                f"[gymnasium] {task}: {g:,.0f} env-steps/s (single env, C MuJoCo, original XML)", flush=True
+            )
+    if args.solver_sweep:
+        settings = [tuple(int(x) for x in s.split("/")) for s in args.solver_sweep.split(",")]
+        payload["solver_sweep"] = {
+            t: solver_sweep(t, settings, args.sweep_batch, args.backend)
+            for t in args.sweep_tasks.split(",")
+            if t
+        }
+    write_result(args.out, "env_throughput", payload)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,209 @@
+"""``mjx-vcf`` command line: train, eval, rollout (and the benchmark/grid commands as they land).
+
+User errors (bad flags, unknown names, invalid values, missing run directories) print one line
+``mjx-vcf: error: ...`` and exit with status 2 — no traceback, and before any compilation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Any
+
+from mjx_vcf.config import ConfigError, TrainConfig
+
+
+class UserError(Exception):
+    """An error the user can fix; printed as one line."""
+
+
+def _parse_set(items: list[str]) -> dict[str, Any]:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UserError(f"--set expects key=value, got {item!r}")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def _train_config(args: argparse.Namespace) -> TrainConfig:
+    overrides: dict[str, Any] = {}
+    for flag, field in (
+        ("env", "env"),
+        ("steps", "total_steps"),
+        ("seeds", "seeds"),
+        ("out", "out_dir"),
+        ("num_envs", "num_envs"),
+        ("backend", "backend"),
+        ("utd", "utd"),
+        ("warmup", "warmup_steps"),
+        ("eval_every", "eval_every"),
+        ("checkpoint_every", "checkpoint_every"),
+        ("replay_capacity", "replay_capacity"),
+        ("collision", "collision"),
+    ):
+        value = getattr(args, flag, None)
+        if value is not None:
+            overrides[field] = value
+    if getattr(args, "no_progress", False):
+        overrides["progress"] = False
+    overrides.update(_parse_set(args.set or []))
+    return TrainConfig.for_method(args.method, **overrides).validate()
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from mjx_vcf.train import Trainer
+
+    if args.resume:
+        run_dir = args.resume
+        path = os.path.join(run_dir, "config.json")
+        if not os.path.exists(path):
+            raise UserError(f"--resume {run_dir}: no config.json there (not a run directory)")
+        with open(path) as f:
+            config = TrainConfig.from_dict(json.load(f)).validate()
+        trainer = Trainer(config, run_dir)
+        summary = trainer.run(resume=True)
+    else:
+        config = _train_config(args)
+        summary = Trainer(config, config.out_dir).run(resume=False)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _load_run(run_dir: str) -> TrainConfig:
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        raise UserError(f"{run_dir}: no config.json there (not a run directory)")
+    with open(path) as f:
+        return TrainConfig.from_dict(json.load(f))
+
+
+def _restore(run_dir: str):
+    import jax
+
+    from mjx_vcf import checkpoint
+    from mjx_vcf.train import Program
+
+    config = _load_run(run_dir)
+    program = Program(config)
+    states, progress = program.init_states(program.seed_keys())
+    try:
+        step, tree, meta = checkpoint.restore_latest(
+            run_dir, checkpoint.abstract({"states": states, "progress": progress})
+        )
+    except checkpoint.NoCheckpointError as e:
+        raise UserError(str(e)) from None
+    return config, program, tree["states"], tree["progress"], jax
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    config, program, states, progress, jax = _restore(args.run_dir)
+    keys = jax.numpy.stack(
+        [jax.random.fold_in(jax.random.PRNGKey(s + 7_777_777), args.seed_offset) for s in config.seeds]
+    )
+    success, returns = program.evaluate(states, keys, args.episodes)
+    out = {
+        "run_dir": args.run_dir,
+        "env_steps_per_seed": int(progress.env_steps),
+        "episodes_per_seed": args.episodes,
+        "seeds": list(config.seeds),
+        "success_rate": [float(v) for v in np.asarray(success)],
+        "mean_success": float(np.mean(np.asarray(success))),
+        "mean_return": [float(v) for v in np.asarray(returns)],
+    }
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+def cmd_rollout(args: argparse.Namespace) -> int:
+    from mjx_vcf.rollout import render_policy_episode
+
+    config, program, states, progress, jax = _restore(args.run_dir)
+    seed_index = (
+        0 if args.seed is None else list(config.seeds).index(args.seed) if args.seed in config.seeds else None
+    )
+    if seed_index is None:
+        raise UserError(f"--seed {args.seed} not among the run's seeds {list(config.seeds)}")
+    info = render_policy_episode(
+        program,
+        states,
+        seed_index,
+        args.video,
+        episode_seed=args.episode_seed,
+        camera=args.camera,
+        size=args.size,
+    )
+    print(json.dumps(info, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from mjx_vcf.config import METHODS
+
+    parser = argparse.ArgumentParser(prog="mjx-vcf", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="train one (env, method) on all its seeds in one program")
+    t.add_argument("--env", help="FetchReach | FetchPush | FetchPickAndPlace | FetchSlide")
+    t.add_argument("--method", default="her", help=f"one of: {', '.join(METHODS)}")
+    t.add_argument("--steps", type=int, help="env steps per seed")
+    t.add_argument("--seeds", help="comma-separated, e.g. 42,123,999")
+    t.add_argument("--num-envs", type=int, dest="num_envs", help="parallel envs per seed")
+    t.add_argument("--utd", type=float, help="updates per env step")
+    t.add_argument("--warmup", type=int, help="uniform-random warm-up env steps")
+    t.add_argument("--eval-every", type=int, dest="eval_every")
+    t.add_argument("--checkpoint-every", type=int, dest="checkpoint_every")
+    t.add_argument("--replay-capacity", type=int, dest="replay_capacity")
+    t.add_argument("--backend", help="auto | mjx | mujoco")
+    t.add_argument("--collision", help="trimmed | original")
+    t.add_argument("--out", help="run directory")
+    t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its newest checkpoint")
+    t.add_argument(
+        "--set", action="append", metavar="KEY=VALUE", help="override any config field, e.g. sac.gamma=0.95"
+    )
+    t.add_argument("--no-progress", action="store_true", dest="no_progress")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("eval", help="re-evaluate a run's newest checkpoint")
+    e.add_argument("run_dir")
+    e.add_argument("--episodes", type=int, default=100)
+    e.add_argument("--seed-offset", type=int, default=0, dest="seed_offset")
+    e.set_defaults(func=cmd_eval)
+
+    r = sub.add_parser("rollout", help="render one policy episode to a GIF or MP4")
+    r.add_argument("run_dir")
+    r.add_argument("--video", required=True, help="out.gif or out.mp4")
+    r.add_argument("--seed", type=int, help="which training seed's policy (default: the first)")
+    r.add_argument("--episode-seed", type=int, default=0, dest="episode_seed")
+    r.add_argument("--camera", default="table")
+    r.add_argument("--size", type=int, default=320)
+    r.set_defaults(func=cmd_rollout)
+
+    for extra in _EXTRA_COMMANDS:
+        extra(sub)
+    return parser
+
+
+# Other modules (benchmarks, grid, VLM probe) register their subcommands here.
+_EXTRA_COMMANDS: list = []
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if getattr(args, "episodes", 1) is not None and getattr(args, "episodes", 1) <= 0:
+            raise UserError("--episodes must be > 0")
+        return args.func(args)
+    except (UserError, ConfigError) as e:
+        print(f"mjx-vcf: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,330 @@
+"""Every hyperparameter of a training run, in one typed config (paper Table 2 defaults).
+
+``TrainConfig.for_method("her", env="FetchPush")`` builds a run's config from a named method
+preset; CLI flags (``--set sac.gamma=0.95``) override any field; ``validate()`` runs before any
+compilation and raises :class:`ConfigError` with one clear line per problem.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from collections.abc import Callable
+from typing import Any
+
+from mjx_vcf.replay.her import HER_STRATEGIES, HERConfig
+from mjx_vcf.replay.sampling import SamplerConfig
+
+
+class ConfigError(ValueError):
+    """A user-facing configuration problem (printed without a traceback by the CLI)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden widths of the actor and of each critic (ReLU)."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the twin critic."""
+    alpha_lr: float = 3e-4
+    """Adam learning rate of log(alpha) (entropy temperature)."""
+    gamma: float = 0.98
+    """Discount (Fetch-standard)."""
+    tau: float = 0.005
+    """Polyak factor of the target critic."""
+    target_entropy: float | None = None
+    """Entropy target for alpha auto-tuning; None means -action_size (-4 on Fetch)."""
+    init_alpha: float = 1.0
+    """Initial entropy temperature."""
+    batch_size: int = 256
+    """Transitions per gradient step."""
+    clip_target_q: bool = False
+    """Clip the TD target to [-1/(1-gamma), 0] (the range of sparse -1/0 returns). Off: plain SAC."""
+    td_reduce: str = "mean"
+    """How the twin critics' |TD errors| become one priority: 'mean' or 'max'."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    env: str = "FetchPush"
+    """Fetch task: FetchReach, FetchPush, FetchPickAndPlace or FetchSlide."""
+    method: str = "her"
+    """Named method preset (see METHODS); sets HER/sampler/channel fields."""
+    backend: str = "auto"
+    """Physics: 'mjx' (device), 'mujoco' (C MuJoCo callback) or 'auto' (mjx on GPU, else mujoco)."""
+    collision: str = "trimmed"
+    """Collision model: 'trimmed' (both backends) or 'original' (mujoco backend only)."""
+    solver_iterations: int | None = None
+    """Override of the Fetch XML's Newton iterations (100); see BENCHMARKS.md for the cost in parity."""
+    ls_iterations: int | None = None
+    """Override of the Fetch XML's line-search iterations (50)."""
+    total_steps: int = 500_000
+    """Env steps per seed."""
+    num_envs: int = 16
+    """Parallel envs per seed (the paper's protocol is 1)."""
+    utd: float = 1.0
+    """Gradient updates per env step; num_envs * utd updates per vector step (must be a whole number)."""
+    warmup_steps: int = 10_000
+    """Env steps (per seed) of uniform-random actions before learning; rounded up to whole episode rounds."""
+    replay_capacity: int = 1_000_000
+    """Replay capacity in transitions (per seed)."""
+    seeds: tuple[int, ...] = (42, 123, 999)
+    """Seeds trained together in one program (vmap)."""
+    eval_every: int = 10_000
+    """Env steps (per seed) between evaluations; rounded to whole episode rounds."""
+    eval_episodes: int = 20
+    """Fresh episodes per evaluation, deterministic policy."""
+    checkpoint_every: int = 50_000
+    """Env steps (per seed) between checkpoints (rounded to an evaluation boundary)."""
+    keep_checkpoints: int = 2
+    """Checkpoints kept on disk (older ones are deleted after a newer one is complete)."""
+    normalize_obs: bool = True
+    """Running mean/std normalisation of observations and goals."""
+    norm_clip: float = 5.0
+    """Clip of normalised inputs."""
+    obs_clip: float = 200.0
+    """Clip of raw observations before normalisation."""
+    sac: SACConfig = SACConfig()
+    """SAC learner hyperparameters."""
+    her: HERConfig = HERConfig()
+    """Hindsight relabelling."""
+    sampler: SamplerConfig = SamplerConfig()
+    """Replay sampler (uniform / PER variants)."""
+    out_dir: str = "runs/default"
+    """Run directory: config, logs, checkpoints, plots."""
+    tensorboard: bool = True
+    """Write TensorBoard event files."""
+    progress: bool = True
+    """Print a live progress line."""
+
+    # -- construction ---------------------------------------------------------------------------
+    @classmethod
+    def for_method(cls, method: str, **overrides: Any) -> TrainConfig:
+        if method not in METHODS:
+            raise ConfigError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
+        base = METHODS[method](cls(method=method))
+        return apply_overrides(base, overrides) if overrides else base
+
+    def validate(self) -> TrainConfig:
+        """Raise ConfigError on the first invalid value; returns self for chaining."""
+        from envs.tasks import TASKS
+
+        problems = []
+        if self.env not in TASKS:
+            problems.append(f"env {self.env!r} unknown; valid: {', '.join(TASKS)}")
+        if self.method not in METHODS:
+            problems.append(f"method {self.method!r} unknown; valid: {', '.join(METHODS)}")
+        if self.backend not in ("auto", "mjx", "mujoco"):
+            problems.append(f"backend {self.backend!r} unknown; valid: auto, mjx, mujoco")
+        if self.collision not in ("trimmed", "original"):
+            problems.append(f"collision {self.collision!r} unknown; valid: trimmed, original")
+        if self.collision == "original" and self.backend == "mjx":
+            problems.append("collision 'original' runs only on the mujoco backend")
+        for name in (
+            "total_steps",
+            "num_envs",
+            "replay_capacity",
+            "eval_every",
+            "eval_episodes",
+            "checkpoint_every",
+            "keep_checkpoints",
+        ):
+            if getattr(self, name) <= 0:
+                problems.append(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.warmup_steps < 0:
+            problems.append(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+        if self.utd <= 0:
+            problems.append(f"utd must be > 0, got {self.utd}")
+        elif abs(self.num_envs * self.utd - round(self.num_envs * self.utd)) > 1e-9:
+            problems.append(
+                f"num_envs * utd must be a whole number of updates per vector step, got {self.num_envs * self.utd}"
+            )
+        if not self.seeds:
+            problems.append("seeds must not be empty")
+        if len(set(self.seeds)) != len(self.seeds):
+            problems.append(f"seeds must be distinct, got {self.seeds}")
+        horizon = 50
+        if self.replay_capacity < horizon * self.num_envs:
+            problems.append(
+                f"replay_capacity {self.replay_capacity} cannot hold one round of {self.num_envs} episodes ({horizon * self.num_envs} transitions)"
+            )
+        if self.sac.batch_size <= 0:
+            problems.append(f"sac.batch_size must be > 0, got {self.sac.batch_size}")
+        elif self.sac.batch_size > self.replay_capacity:
+            problems.append(
+                f"sac.batch_size {self.sac.batch_size} exceeds replay_capacity {self.replay_capacity}"
+            )
+        if not 0.0 < self.sac.gamma < 1.0:
+            problems.append(f"sac.gamma must be in (0, 1), got {self.sac.gamma}")
+        if not 0.0 < self.sac.tau <= 1.0:
+            problems.append(f"sac.tau must be in (0, 1], got {self.sac.tau}")
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha"):
+            if getattr(self.sac, name) <= 0:
+                problems.append(f"sac.{name} must be > 0, got {getattr(self.sac, name)}")
+        if any(w <= 0 for w in self.sac.hidden) or not self.sac.hidden:
+            problems.append(f"sac.hidden must be positive widths, got {self.sac.hidden}")
+        if self.sac.td_reduce not in ("mean", "max"):
+            problems.append(f"sac.td_reduce must be 'mean' or 'max', got {self.sac.td_reduce!r}")
+        if self.her.strategy not in HER_STRATEGIES:
+            problems.append(f"her.strategy {self.her.strategy!r} unknown; valid: {', '.join(HER_STRATEGIES)}")
+        if self.norm_clip <= 0 or self.obs_clip <= 0:
+            problems.append("norm_clip and obs_clip must be > 0")
+        if problems:
+            raise ConfigError("; ".join(problems))
+        return self
+
+    # -- serialisation --------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        return _from_dict(cls, data)
+
+
+# ------------------------------------------------------------------------------------------------
+# Method presets: each maps a base config to the method's config. Later channels add entries.
+# ------------------------------------------------------------------------------------------------
+
+
+def _method_uniform(c: TrainConfig) -> TrainConfig:
+    return dataclasses.replace(c, her=HERConfig(strategy="none"), sampler=SamplerConfig(kind="uniform"))
+
+
+def _method_her(c: TrainConfig) -> TrainConfig:
+    return dataclasses.replace(
+        c, her=HERConfig(strategy="future", k=4), sampler=SamplerConfig(kind="uniform")
+    )
+
+
+METHODS: dict[str, Callable[[TrainConfig], TrainConfig]] = {
+    "uniform": _method_uniform,
+    "her": _method_her,
+}
+
+
+def register_method(name: str, preset: Callable[[TrainConfig], TrainConfig]) -> None:
+    """Add a named method preset (used by the PER and counterfactual modules)."""
+    METHODS[name] = preset
+
+
+# ------------------------------------------------------------------------------------------------
+# Overrides ("sac.gamma=0.95") and dict round trips
+# ------------------------------------------------------------------------------------------------
+
+
+def _field_types(cls) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(tp: Any, value: Any, name: str) -> Any:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
+            if type(None) in args:
+                return None
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(arg, value, name)
+            except (ConfigError, ValueError, TypeError):
+                continue
+        raise ConfigError(f"{name}: cannot read {value!r} as {tp}")
+    if origin is tuple:
+        if isinstance(value, str):
+            value = [v for v in value.replace(" ", "").split(",") if v]
+        elem = args[0] if args else str
+        return tuple(_coerce(elem, v, name) for v in value)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("1", "true", "yes", "on"):
+            return True
+        if isinstance(value, str) and value.lower() in ("0", "false", "no", "off"):
+            return False
+        raise ConfigError(f"{name}: expected a boolean, got {value!r}")
+    if tp is int:
+        if isinstance(value, bool):
+            raise ConfigError(f"{name}: expected an integer, got {value!r}")
+        if isinstance(value, str):
+            value = value.replace("_", "")
+            try:
+                f = float(value)
+            except ValueError:
+                raise ConfigError(f"{name}: expected an integer, got {value!r}") from None
+            if f != int(f):
+                raise ConfigError(f"{name}: expected an integer, got {value!r}")
+            return int(f)
+        return int(value)
+    if tp is float:
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{name}: expected a number, got {value!r}") from None
+    if tp is str:
+        return str(value)
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if isinstance(value, dict):
+            return _from_dict(tp, value)
+        raise ConfigError(f"{name}: expected a mapping for {tp.__name__}")
+    return value
+
+
+def _from_dict(cls, data: dict[str, Any]):
+    hints = _field_types(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - known
+    if unknown:
+        raise ConfigError(f"unknown {cls.__name__} field(s): {', '.join(sorted(unknown))}")
+    kwargs = {k: _coerce(hints[k], v, k) for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+def apply_overrides(config: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
+    """Return ``config`` with dotted-path overrides applied (``{"sac.gamma": 0.95, "env": "FetchReach"}``)."""
+    nested: dict[str, dict[str, Any]] = {}
+    top: dict[str, Any] = {}
+    for key, value in overrides.items():
+        head, _, rest = key.partition(".")
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            top[key] = value
+    hints = _field_types(TrainConfig)
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    changes: dict[str, Any] = {}
+    for key, value in top.items():
+        if key not in known:
+            raise ConfigError(f"unknown config field {key!r}")
+        changes[key] = _coerce(hints[key], value, key)
+    for head, sub in nested.items():
+        if head not in known or not dataclasses.is_dataclass(hints[head]):
+            raise ConfigError(f"unknown config section {head!r}")
+        current = getattr(config, head)
+        sub_cls = type(current)
+        sub_hints = _field_types(sub_cls)
+        sub_known = {f.name for f in dataclasses.fields(sub_cls)}
+        sub_changes = {}
+        for k, v in sub.items():
+            if k not in sub_known:
+                raise ConfigError(f"unknown field {head}.{k}")
+            sub_changes[k] = _coerce(sub_hints[k], v, f"{head}.{k}")
+        try:
+            changes[head] = dataclasses.replace(current, **sub_changes)
+        except ValueError as e:
+            raise ConfigError(f"{head}: {e}") from None
+    return dataclasses.replace(config, **changes)

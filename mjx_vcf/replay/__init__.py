@@ -1,0 +1,1 @@
+"""Replay: the episode ring buffer, HER relabelling and the (prioritised) samplers."""

@@ -1,0 +1,92 @@
+"""Hindsight Experience Replay relabelling at sampling time (Andrychowicz et al., 2017).
+
+Priorities and IS weights belong to stored transitions; relabelling happens after a transition is
+chosen, so HER composes with any sampler. Rewards are recomputed with the env's own reward
+function on the relabelled goal.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mjx_vcf.replay.buffer import ReplayState
+
+HER_STRATEGIES = ("future", "final", "none")
+
+
+@dataclasses.dataclass(frozen=True)
+class HERConfig:
+    strategy: str = "future"
+    """'future' (goal = an achieved goal later in the same episode), 'final' (the episode's last
+    achieved goal) or 'none' (no relabelling)."""
+    k: int = 4
+    """Hindsight transitions per real one: a sampled transition is relabelled with probability
+    1 - 1/(1+k) (0.8 for k=4)."""
+
+    def __post_init__(self) -> None:
+        if self.strategy not in HER_STRATEGIES:
+            raise ValueError(f"unknown HER strategy {self.strategy!r}; valid: {', '.join(HER_STRATEGIES)}")
+        if self.k < 0:
+            raise ValueError(f"HER k must be >= 0, got {self.k}")
+
+    @property
+    def relabel_probability(self) -> float:
+        return 0.0 if self.strategy == "none" else 1.0 - 1.0 / (1.0 + self.k)
+
+
+@struct.dataclass
+class TransitionBatch:
+    obs: jax.Array  # [B, obs_size]
+    goal: jax.Array  # [B, goal_size] (relabelled where HER applied)
+    action: jax.Array  # [B, action_size]
+    reward: jax.Array  # [B] env reward for (achieved_goal_{t+1}, goal)
+    next_obs: jax.Array  # [B, obs_size]
+    relabelled: jax.Array  # [B] bool
+    goal_step: jax.Array  # [B] int32, the achieved-goal index the goal came from (-1: original)
+
+
+def sample_goal_steps(
+    rng: jax.Array, t: jax.Array, horizon: int, config: HERConfig
+) -> tuple[jax.Array, jax.Array]:
+    """Which achieved-goal index (in [t+1, T]) replaces the goal, and where relabelling applies."""
+    k_p, k_f = jax.random.split(rng)
+    relabel = jax.random.uniform(k_p, t.shape) < config.relabel_probability
+    if config.strategy == "future":
+        # Uniform over the achieved goals of the steps after t: indices t+1 .. T of the T+1 array.
+        offset = jax.random.uniform(k_f, t.shape) * (horizon - t)
+        goal_step = t + 1 + jnp.floor(offset).astype(jnp.int32)
+        goal_step = jnp.minimum(goal_step, horizon)
+    else:
+        goal_step = jnp.full_like(t, horizon)
+    return relabel, goal_step
+
+
+def make_batch(
+    rng: jax.Array,
+    state: ReplayState,
+    ep: jax.Array,
+    t: jax.Array,
+    compute_reward: Callable[[jax.Array, jax.Array], jax.Array],
+    config: HERConfig,
+) -> TransitionBatch:
+    """Gather transitions (ep, t) and relabel their goals per ``config``."""
+    horizon = state.horizon
+    relabel, goal_step = sample_goal_steps(rng, t, horizon, config)
+    original = state.desired_goal[ep]
+    hindsight = state.achieved_goal[ep, goal_step]
+    goal = jnp.where(relabel[:, None], hindsight, original)
+    next_ag = state.achieved_goal[ep, t + 1]
+    return TransitionBatch(
+        obs=state.obs[ep, t],
+        goal=goal,
+        action=state.action[ep, t],
+        reward=compute_reward(next_ag, goal),
+        next_obs=state.obs[ep, t + 1],
+        relabelled=relabel,
+        goal_step=jnp.where(relabel, goal_step, -1),
+    )

@@ -1,0 +1,194 @@
+"""Run logging: JSONL of every record, CSV of evaluations, TensorBoard events, progress line, plot.
+
+The host loop hands over plain dicts of numbers; nothing here touches JAX.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, (np.floating, float)):
+        f = float(value)
+        return f if math.isfinite(f) else str(f)
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    return value
+
+
+class RunLogger:
+    """Appends records to ``metrics.jsonl`` (kind = 'train' | 'eval' | 'event') and ``eval.csv``."""
+
+    def __init__(self, run_dir: str, seeds: Sequence[int], tensorboard: bool = True, progress: bool = True):
+        self.run_dir = run_dir
+        self.seeds = list(seeds)
+        self.progress = progress
+        os.makedirs(run_dir, exist_ok=True)
+        self.jsonl_path = os.path.join(run_dir, "metrics.jsonl")
+        self.csv_path = os.path.join(run_dir, "eval.csv")
+        self._tb = None
+        if tensorboard:
+            try:
+                from tensorboardX import SummaryWriter
+
+                self._tb = SummaryWriter(os.path.join(run_dir, "tb"))
+            except ImportError:  # pragma: no cover - optional
+                self._tb = None
+        self._t0 = time.time()
+
+    # -- resume support -------------------------------------------------------------------------
+    def truncate_after(self, env_steps: int) -> None:
+        """Drop records past ``env_steps`` (work lost after the last checkpoint is redone)."""
+        if os.path.exists(self.jsonl_path):
+            with open(self.jsonl_path) as f:
+                rows = [json.loads(line) for line in f if line.strip()]
+            keep = [r for r in rows if r.get("env_steps", 0) <= env_steps]
+            with open(self.jsonl_path, "w") as f:
+                for r in keep:
+                    f.write(json.dumps(r) + "\n")
+        if os.path.exists(self.csv_path):
+            with open(self.csv_path) as f:
+                rows = list(csv.DictReader(f))
+            keep = [r for r in rows if int(float(r["env_steps"])) <= env_steps]
+            self._write_csv(keep, mode="w")
+
+    def _write_csv(self, rows: list[dict[str, Any]], mode: str) -> None:
+        fields = ["env_steps", "seed", "success_rate", "mean_return", "wall_s"]
+        new = mode == "w" or not os.path.exists(self.csv_path)
+        with open(self.csv_path, mode, newline="") as f:
+            w = csv.DictWriter(f, fieldnames=fields)
+            if new:
+                w.writeheader()
+            for r in rows:
+                w.writerow({k: r[k] for k in fields})
+
+    # -- records --------------------------------------------------------------------------------
+    def write(self, kind: str, env_steps: int, **values: Any) -> None:
+        record = {"kind": kind, "env_steps": int(env_steps), "time": time.time(), **_jsonable(values)}
+        with open(self.jsonl_path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        if self._tb is not None:
+            for key, value in values.items():
+                arr = np.asarray(value, dtype=np.float64) if _is_numeric(value) else None
+                if arr is None:
+                    continue
+                if arr.ndim == 0:
+                    self._tb.add_scalar(f"{kind}/{key}", float(arr), env_steps)
+                elif arr.ndim == 1 and arr.shape[0] == len(self.seeds):
+                    for seed, v in zip(self.seeds, arr, strict=True):
+                        self._tb.add_scalar(f"{kind}/{key}/seed{seed}", float(v), env_steps)
+                    self._tb.add_scalar(f"{kind}/{key}/mean", float(arr.mean()), env_steps)
+
+    def eval(self, env_steps: int, success: np.ndarray, returns: np.ndarray, wall_s: float) -> None:
+        self.write("eval", env_steps, success_rate=success, mean_return=returns, wall_s=wall_s)
+        rows = [
+            {
+                "env_steps": env_steps,
+                "seed": s,
+                "success_rate": float(v),
+                "mean_return": float(r),
+                "wall_s": round(wall_s, 3),
+            }
+            for s, v, r in zip(self.seeds, success, returns, strict=True)
+        ]
+        self._write_csv(rows, mode="a")
+
+    def line(
+        self, env_steps: int, total_steps: int, sps: float, success: np.ndarray | None, extra: str = ""
+    ) -> None:
+        if not self.progress:
+            return
+        frac = min(1.0, env_steps / max(total_steps, 1))
+        width = 24
+        bar = "#" * int(frac * width) + "-" * (width - int(frac * width))
+        eta = (total_steps - env_steps) / sps if sps > 0 else float("nan")
+        succ = (
+            "n/a" if success is None else f"{np.mean(success):.2f} [{' '.join(f'{v:.2f}' for v in success)}]"
+        )
+        msg = (
+            f"[{bar}] {env_steps:>9,d}/{total_steps:,d} steps/seed | {sps:,.0f} env-steps/s (all seeds) | "
+            f"success {succ} | elapsed {_fmt_s(time.time() - self._t0)} | eta {_fmt_s(eta)}"
+        )
+        print(msg + (f" | {extra}" if extra else ""), file=sys.stdout, flush=True)
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+
+
+def _is_numeric(value: Any) -> bool:
+    try:
+        np.asarray(value, dtype=np.float64)
+        return True
+    except (TypeError, ValueError):
+        return False
+
+
+def _fmt_s(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    seconds = int(seconds)
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
+
+
+def read_evals(run_dir: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """(env_steps [K], success [K, seeds], seeds) from a run's metrics.jsonl."""
+    steps, succ, seeds = [], [], []
+    path = os.path.join(run_dir, "metrics.jsonl")
+    with open(path) as f:
+        for line in f:
+            r = json.loads(line)
+            if r.get("kind") == "eval":
+                steps.append(r["env_steps"])
+                succ.append(r["success_rate"])
+            elif r.get("kind") == "event" and r.get("event") == "start":
+                seeds = r.get("seeds", seeds)
+    return np.asarray(steps), np.asarray(succ, dtype=np.float64), seeds
+
+
+def plot_learning_curve(run_dir: str, title: str, out_path: str | None = None) -> str:
+    """Success rate vs env steps: each seed thin, mean bold with a +-SE band. Returns the PNG path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps, succ, seeds = read_evals(run_dir)
+    out_path = out_path or os.path.join(run_dir, "learning_curve.png")
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    if len(steps):
+        for i in range(succ.shape[1]):
+            label = f"seed {seeds[i]}" if i < len(seeds) else f"seed {i}"
+            ax.plot(steps, succ[:, i], lw=0.8, alpha=0.6, label=label)
+        mean = succ.mean(axis=1)
+        se = succ.std(axis=1, ddof=1) / np.sqrt(succ.shape[1]) if succ.shape[1] > 1 else np.zeros_like(mean)
+        ax.plot(steps, mean, color="k", lw=2, label="mean")
+        ax.fill_between(steps, mean - se, mean + se, color="k", alpha=0.15, label="±SE")
+    ax.set_xlabel("env steps (per seed)")
+    ax.set_ylabel("eval success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out_path)
+    plt.close(fig)
+    return out_path

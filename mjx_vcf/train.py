@@ -1,0 +1,421 @@
+"""The jitted training program and its thin host loop.
+
+Device side (one ``jax.jit``): a ``lax.scan`` over *episode rounds*; a round resets ``num_envs``
+envs per seed, then scans the 50 env steps of the episode, each step being act -> step envs ->
+``num_envs * utd`` SAC updates (each: sample -> HER relabel -> update -> new priorities); at the
+round's end the finished episodes enter the replay ring and the normalisers. All seeds run in
+lockstep inside the same program through ``vmap``; the warm-up / learning switch is a scalar
+``lax.cond`` outside the seed vmap, so it stays a real branch.
+
+Host side (:class:`Trainer`): runs one chunk of rounds per evaluation interval, evaluates, logs,
+checkpoints, and resumes from the newest complete checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+import envs
+from mjx_vcf import checkpoint, normalizer, sac
+from mjx_vcf.config import ConfigError, TrainConfig
+from mjx_vcf.replay import buffer, her, sampling
+from mjx_vcf.runlog import RunLogger, plot_learning_curve
+
+HORIZON = 50
+
+
+class TrainingDiverged(RuntimeError):
+    """A non-finite value appeared; the message names where. The last checkpoint is kept."""
+
+
+@struct.dataclass
+class SeedState:
+    """Everything one seed learns with (vmapped over seeds)."""
+
+    sac: sac.SACState
+    obs_stats: normalizer.RunningStats
+    goal_stats: normalizer.RunningStats
+    replay: buffer.ReplayState
+    rng: jax.Array  # raw uint32[2] key (checkpoint-friendly)
+
+
+@struct.dataclass
+class Progress:
+    """Counters shared by all seeds (they run in lockstep)."""
+
+    env_steps: jax.Array  # () int32, env steps per seed so far
+    rounds: jax.Array  # () int32, episode rounds so far
+    updates: jax.Array  # () int32, gradient updates per seed so far
+
+
+class Program:
+    """The compiled pieces of a run: env, networks and the jitted round/eval functions."""
+
+    def __init__(self, config: TrainConfig):
+        self.config = config
+        self.env = envs.make(
+            config.env,
+            backend=config.backend,
+            collision=config.collision,
+            solver_iterations=config.solver_iterations,
+            ls_iterations=config.ls_iterations,
+        )
+        if self.env.max_episode_steps != HORIZON:
+            raise ConfigError(f"episode horizon {self.env.max_episode_steps} != {HORIZON}")
+        self.obs_size = self.env.observation_size
+        self.goal_size = self.env.goal_size
+        self.action_size = self.env.action_size
+        self.nets = sac.make_nets(config.sac, self.action_size)
+        self.num_envs = config.num_envs
+        self.updates_per_step = int(round(config.num_envs * config.utd))
+        self.steps_per_round = config.num_envs * HORIZON
+        self.run_rounds = jax.jit(self._run_rounds, static_argnums=(2,), donate_argnums=(0,))
+        self.evaluate = jax.jit(self._evaluate, static_argnums=(2,))
+        self.init_states = jax.jit(self._init_states)
+
+    # -- state ----------------------------------------------------------------------------------
+    def _init_seed(self, key: jax.Array) -> SeedState:
+        c = self.config
+        k_sac, k_rng = jax.random.split(key)
+        replay = buffer.init(c.replay_capacity, HORIZON, self.obs_size, self.goal_size, self.action_size)
+        replay = replay.replace(priority=sampling.init_priority(c.sampler, replay.capacity_episodes, HORIZON))
+        return SeedState(
+            sac=sac.init(self.nets, k_sac, self.obs_size + self.goal_size, self.action_size, c.sac),
+            obs_stats=normalizer.init(self.obs_size),
+            goal_stats=normalizer.init(self.goal_size),
+            replay=replay,
+            rng=k_rng,
+        )
+
+    def _init_states(self, keys: jax.Array) -> tuple[SeedState, Progress]:
+        states = jax.vmap(self._init_seed)(keys)
+        zero = jnp.int32(0)
+        return states, Progress(env_steps=zero, rounds=zero, updates=zero)
+
+    def seed_keys(self) -> jax.Array:
+        return jnp.stack([jax.random.PRNGKey(s) for s in self.config.seeds])
+
+    # -- policy inputs --------------------------------------------------------------------------
+    def _inputs(self, s: SeedState, obs: jax.Array, goal: jax.Array) -> jax.Array:
+        c = self.config
+        obs = jnp.clip(obs, -c.obs_clip, c.obs_clip)
+        if c.normalize_obs:
+            obs = normalizer.normalize(s.obs_stats, obs, c.norm_clip)
+            goal = normalizer.normalize(s.goal_stats, goal, c.norm_clip)
+        return jnp.concatenate([obs, goal], axis=-1)
+
+    def _act(self, s: SeedState, obs: dict, rng: jax.Array, random_phase: jax.Array) -> jax.Array:
+        k_pol, k_rand = jax.random.split(rng)
+        x = self._inputs(s, obs["observation"], obs["desired_goal"])
+        policy = sac.policy_action(self.nets, s.sac.actor_params, x, k_pol)
+        uniform = jax.random.uniform(k_rand, policy.shape, policy.dtype, -1.0, 1.0)
+        return jnp.where(random_phase, uniform, policy)
+
+    # -- learning -------------------------------------------------------------------------------
+    def _update_one(self, s: SeedState, key: jax.Array, env_steps: jax.Array) -> tuple[SeedState, dict]:
+        c = self.config
+        k_sample, k_her, k_sac = jax.random.split(key, 3)
+        ep, t, weight = sampling.sample(s.replay, k_sample, c.sac.batch_size, env_steps, c.sampler)
+        tb = her.make_batch(k_her, s.replay, ep, t, self.env.compute_reward, c.her)
+        batch = sac.Batch(
+            x=self._inputs(s, tb.obs, tb.goal),
+            action=tb.action,
+            reward=tb.reward,
+            next_x=self._inputs(s, tb.next_obs, tb.goal),
+            weight=weight,
+        )
+        new_sac, metrics, td_abs = sac.update(self.nets, s.sac, batch, k_sac, c.sac)
+        replay = sampling.update(s.replay, ep, t, td_abs, c.sampler)
+        metrics = {**metrics, "reward_mean": jnp.mean(tb.reward), "relabelled": jnp.mean(tb.relabelled)}
+        return s.replace(sac=new_sac, replay=replay), metrics
+
+    def _updates(self, states: SeedState, key: jax.Array, env_steps: jax.Array) -> tuple[SeedState, dict]:
+        """``updates_per_step`` sequential updates of every seed."""
+        n_seeds = len(self.config.seeds)
+        keys = jax.random.split(key, self.updates_per_step * n_seeds).reshape(
+            self.updates_per_step, n_seeds, -1
+        )
+
+        def body(st, k):
+            return jax.vmap(self._update_one, in_axes=(0, 0, None))(st, k, env_steps)
+
+        states, metrics = jax.lax.scan(body, states, keys)
+        return states, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+
+    def _metric_zeros(self) -> dict:
+        n = len(self.config.seeds)
+        names = (
+            "critic_loss",
+            "actor_loss",
+            "alpha_loss",
+            "alpha",
+            "q_mean",
+            "entropy",
+            "td_abs_mean",
+            "reward_mean",
+            "relabelled",
+        )
+        return {k: jnp.zeros((n,), jnp.float32) for k in names}
+
+    # -- one episode round ----------------------------------------------------------------------
+    def _round(self, carry: tuple[SeedState, Progress], _: Any) -> tuple[tuple[SeedState, Progress], dict]:
+        c = self.config
+        states, progress = carry
+        n_envs, n_seeds = self.num_envs, len(c.seeds)
+
+        def split(s: SeedState):
+            k = jax.random.split(s.rng, 4)
+            return s.replace(rng=k[0]), k[1], k[2], k[3]
+
+        states, k_reset, k_steps, k_upd = jax.vmap(split)(states)
+        reset_keys = jax.vmap(lambda k: jax.random.split(k, n_envs))(k_reset)
+        env_states = jax.vmap(jax.vmap(self.env.reset))(reset_keys)  # [S, N]
+        step_keys = jax.vmap(lambda k: jax.random.split(k, HORIZON))(k_steps).swapaxes(0, 1)  # [T, S]
+        upd_keys = jax.random.split(k_upd[0], HORIZON)  # shared split source; per-seed keys inside
+
+        def step(carry, inputs):
+            states, env_states, env_steps, updates = carry
+            keys_t, upd_key = inputs
+            random_phase = env_steps < c.warmup_steps
+            obs = env_states.obs
+            actions = jax.vmap(
+                lambda s, o, k: jax.vmap(self._act, in_axes=(None, 0, 0, None))(
+                    s, o, jax.random.split(k, n_envs), random_phase
+                )
+            )(states, obs, keys_t)
+            next_env = jax.vmap(jax.vmap(self.env.step))(env_states, actions)
+            env_steps = env_steps + n_envs
+            learn = (~random_phase) & (progress.rounds > 0)
+            states, metrics = jax.lax.cond(
+                learn,
+                lambda st: self._updates(st, upd_key, env_steps),
+                lambda st: (st, self._metric_zeros()),
+                states,
+            )
+            updates = updates + jnp.where(learn, self.updates_per_step, 0)
+            record = (obs["observation"], obs["achieved_goal"], actions)
+            return (states, next_env, env_steps, updates), (record, metrics, learn)
+
+        (states, final_env, env_steps, updates), (records, metrics, learned) = jax.lax.scan(
+            step, (states, env_states, progress.env_steps, progress.updates), (step_keys, upd_keys)
+        )
+        obs_t, ag_t, act_t = records  # [T, S, N, ...]
+
+        def episode_major(x):  # [T, S, N, ...] -> [S, N, T, ...]
+            return jnp.moveaxis(x, 0, 2)
+
+        obs = jnp.concatenate([episode_major(obs_t), final_env.obs["observation"][:, :, None]], axis=2)
+        ag = jnp.concatenate([episode_major(ag_t), final_env.obs["achieved_goal"][:, :, None]], axis=2)
+        batch = buffer.EpisodeBatch(
+            obs=obs,
+            achieved_goal=ag,
+            desired_goal=final_env.obs["desired_goal"],
+            action=episode_major(act_t),
+        )
+
+        def insert(s: SeedState, b: buffer.EpisodeBatch) -> SeedState:
+            replay, slots, _ = buffer.add(s.replay, b)
+            replay = sampling.on_insert(replay, slots, c.sampler)
+            obs_stats = normalizer.update(s.obs_stats, jnp.clip(b.obs, -c.obs_clip, c.obs_clip))
+            goal_stats = normalizer.update(normalizer.update(s.goal_stats, b.desired_goal), b.achieved_goal)
+            return s.replace(replay=replay, obs_stats=obs_stats, goal_stats=goal_stats)
+
+        states = jax.vmap(insert)(states, batch)
+        n_learn = jnp.maximum(jnp.sum(learned), 1)
+        round_metrics = jax.tree.map(lambda m: jnp.sum(m, axis=0) / n_learn, metrics)  # [S]
+        round_metrics["train_success"] = jnp.mean(final_env.info["is_success"], axis=1)
+        round_metrics["learning"] = jnp.broadcast_to(jnp.any(learned), (n_seeds,)).astype(jnp.float32)
+        progress = Progress(env_steps=env_steps, rounds=progress.rounds + 1, updates=updates)
+        return (states, progress), round_metrics
+
+    def _run_rounds(self, states: SeedState, progress: Progress, n_rounds: int):
+        (states, progress), metrics = jax.lax.scan(self._round, (states, progress), None, length=n_rounds)
+        return states, progress, metrics  # metrics [n_rounds, S]
+
+    # -- evaluation -----------------------------------------------------------------------------
+    def _evaluate(self, states: SeedState, keys: jax.Array, n_episodes: int) -> tuple[jax.Array, jax.Array]:
+        """(success rate [S], mean return [S]) of the deterministic policy on fresh episodes."""
+
+        def one_seed(s: SeedState, key: jax.Array):
+            env_states = jax.vmap(self.env.reset)(jax.random.split(key, n_episodes))
+
+            def body(es, _):
+                x = self._inputs(s, es.obs["observation"], es.obs["desired_goal"])
+                a = sac.policy_action(self.nets, s.sac.actor_params, x, None)
+                es = jax.vmap(self.env.step)(es, a)
+                return es, es.reward
+
+            es, rewards = jax.lax.scan(body, env_states, None, length=HORIZON)
+            return jnp.mean(es.info["is_success"]), jnp.mean(jnp.sum(rewards, axis=0))
+
+        return jax.vmap(one_seed)(states, keys)
+
+    def eval_keys(self, eval_index: int) -> jax.Array:
+        # Evaluation episodes depend only on (seed, evaluation index): a resumed run and an
+        # uninterrupted run evaluate on the same episodes.
+        return jnp.stack(
+            [jax.random.fold_in(jax.random.PRNGKey(s + 1_000_003), eval_index) for s in self.config.seeds]
+        )
+
+
+def _check_finite(metrics: dict[str, np.ndarray], env_steps: int) -> None:
+    for name, value in metrics.items():
+        arr = np.asarray(value, dtype=np.float64)
+        if not np.all(np.isfinite(arr)):
+            raise TrainingDiverged(
+                f"non-finite {name} in the training round ending at env step {env_steps} "
+                f"(values {arr.ravel()[:6]}); the last checkpoint is kept"
+            )
+
+
+class Trainer:
+    """Host loop: chunks of rounds, evaluation, logging, checkpoints, resume."""
+
+    def __init__(self, config: TrainConfig, run_dir: str | None = None):
+        self.config = config.validate()
+        self.run_dir = run_dir or config.out_dir
+        self.program = Program(self.config)
+        p = self.program
+        self.rounds_per_eval = max(1, round(config.eval_every / p.steps_per_round))
+        self.total_rounds = max(1, math.ceil(config.total_steps / p.steps_per_round))
+        evals_per_ckpt = max(1, round(config.checkpoint_every / (self.rounds_per_eval * p.steps_per_round)))
+        self.rounds_per_ckpt = evals_per_ckpt * self.rounds_per_eval
+
+    def _save(self, states: SeedState, progress: Progress, eval_index: int, wall: float) -> None:
+        meta = {
+            "env_steps": int(progress.env_steps),
+            "rounds": int(progress.rounds),
+            "eval_index": eval_index,
+            "wall_s": wall,
+            "config": self.config.to_dict(),
+        }
+        checkpoint.save(
+            self.run_dir,
+            int(progress.rounds),
+            {"states": states, "progress": progress},
+            meta,
+            self.config.keep_checkpoints,
+        )
+
+    def run(self, resume: bool = False) -> dict[str, Any]:
+        c, p = self.config, self.program
+        os.makedirs(self.run_dir, exist_ok=True)
+        log = RunLogger(self.run_dir, c.seeds, tensorboard=c.tensorboard, progress=c.progress)
+        states, progress = p.init_states(p.seed_keys())
+        eval_index, wall_before = 0, 0.0
+        if resume and checkpoint.steps(self.run_dir):
+            step, tree, meta = checkpoint.restore_latest(
+                self.run_dir, checkpoint.abstract({"states": states, "progress": progress})
+            )
+            states, progress = tree["states"], tree["progress"]
+            eval_index, wall_before = meta["eval_index"], meta["wall_s"]
+            log.truncate_after(int(progress.env_steps))
+            log.write("event", int(progress.env_steps), event="resume", checkpoint_round=step)
+            print(
+                f"[train] resumed {self.run_dir} at round {step} ({int(progress.env_steps):,} env steps/seed)",
+                flush=True,
+            )
+        else:
+            with open(os.path.join(self.run_dir, "config.json"), "w") as f:
+                f.write(c.to_json())
+            log.write(
+                "event",
+                0,
+                event="start",
+                seeds=list(c.seeds),
+                backend=p.env.config.backend,
+                device=str(jax.devices()[0]),
+                env=c.env,
+                method=c.method,
+            )
+        t_start = time.time()
+        last_success = None
+        compile_s = 0.0
+        try:
+            if eval_index == 0:
+                success, returns = p.evaluate(states, p.eval_keys(0), c.eval_episodes)
+                success, returns = np.asarray(success), np.asarray(returns)
+                log.eval(0, success, returns, wall_before)
+                eval_index, last_success = 1, success
+            while int(progress.rounds) < self.total_rounds:
+                done = int(progress.rounds)
+                n = min(self.rounds_per_eval, self.total_rounds - done)
+                t0 = time.time()
+                states, progress, metrics = p.run_rounds(states, progress, n)
+                metrics = jax.device_get(metrics)
+                dt = time.time() - t0
+                env_steps = int(progress.env_steps)
+                if done == 0 or (n != self.rounds_per_eval and compile_s == 0.0):
+                    compile_s = dt  # first call of this chunk length includes compilation
+                _check_finite({k: v for k, v in metrics.items()}, env_steps)
+                success, returns = p.evaluate(states, p.eval_keys(eval_index), c.eval_episodes)
+                success, returns = np.asarray(success), np.asarray(returns)
+                wall = wall_before + time.time() - t_start
+                log.write(
+                    "train",
+                    env_steps,
+                    **{k: np.asarray(v)[-1] for k, v in metrics.items()},
+                    chunk_seconds=dt,
+                    sps=n * p.steps_per_round * len(c.seeds) / dt,
+                    updates=int(progress.updates),
+                )
+                log.eval(env_steps, success, returns, wall)
+                eval_index += 1
+                last_success = success
+                log.line(
+                    env_steps,
+                    self.total_rounds * p.steps_per_round,
+                    n * p.steps_per_round * len(c.seeds) / dt,
+                    success,
+                )
+                if (
+                    int(progress.rounds) % self.rounds_per_ckpt == 0
+                    or int(progress.rounds) >= self.total_rounds
+                ):
+                    self._save(states, progress, eval_index, wall)
+        finally:
+            log.close()
+        wall = wall_before + time.time() - t_start
+        plot = plot_learning_curve(self.run_dir, f"{c.env} / {c.method} ({len(c.seeds)} seeds)")
+        summary = {
+            "env": c.env,
+            "method": c.method,
+            "env_steps_per_seed": int(progress.env_steps),
+            "seeds": list(c.seeds),
+            "final_success": [float(v) for v in last_success] if last_success is not None else None,
+            "wall_s": wall,
+            "first_chunk_s_incl_compile": compile_s,
+            "backend": p.env.config.backend,
+            "device": str(jax.devices()[0]),
+            "learning_curve": plot,
+        }
+        with open(os.path.join(self.run_dir, "summary.json"), "w") as f:
+            json.dump(summary, f, indent=2)
+        return summary
+
+
+def train(config: TrainConfig, run_dir: str | None = None, resume: bool = False) -> dict[str, Any]:
+    return Trainer(config, run_dir).run(resume=resume)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from mjx_vcf.cli import main as cli_main
+
+    return cli_main(["train", *(argv if argv is not None else sys.argv[1:])])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+
+__all__ = ["Program", "Progress", "SeedState", "Trainer", "TrainingDiverged", "train"]

@@ -1,0 +1,315 @@
+"""Trainer pieces on CPU at tiny size: buffer, HER, normaliser, SAC loss pieces, a short training
+run, checkpoint round trip and exact resume."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_vcf import normalizer, sac
+from mjx_vcf.config import ConfigError, SACConfig, TrainConfig
+from mjx_vcf.networks import sample_action
+from mjx_vcf.replay import buffer, her
+
+T = 50
+
+
+def _episodes(rng: np.random.Generator, b: int, obs_size: int = 25) -> buffer.EpisodeBatch:
+    return buffer.EpisodeBatch(
+        obs=jnp.asarray(rng.normal(size=(b, T + 1, obs_size)), jnp.float32),
+        achieved_goal=jnp.asarray(rng.normal(size=(b, T + 1, 3)), jnp.float32),
+        desired_goal=jnp.asarray(rng.normal(size=(b, 3)), jnp.float32),
+        action=jnp.asarray(rng.uniform(-1, 1, size=(b, T, 4)), jnp.float32),
+    )
+
+
+# -- replay buffer ---------------------------------------------------------------------------------
+
+
+def test_buffer_ring_mask_and_ids():
+    rng = np.random.default_rng(0)
+    state = buffer.init(5 * T, T, 25, 3, 4)  # 5 episodes
+    b1 = _episodes(rng, 3)
+    state, slots, ids = buffer.add(state, b1)
+    np.testing.assert_array_equal(slots, [0, 1, 2])
+    np.testing.assert_array_equal(ids, [0, 1, 2])
+    b2 = _episodes(rng, 4)
+    mask = jnp.array([True, False, True, True])
+    state, slots, ids = buffer.add(state, b2, mask, source=buffer.SOURCE_COUNTERFACTUAL)
+    # Masked-in rows are packed: slots 3, 4 then the ring wraps to 0.
+    np.testing.assert_array_equal(slots, [3, -1, 4, 0])
+    np.testing.assert_array_equal(ids, [3, -1, 4, 5])
+    assert int(state.num_episodes) == 5 and int(state.insert_pos) == 1
+    np.testing.assert_array_equal(state.obs[0], b2.obs[3])  # overwritten by the wrap
+    np.testing.assert_array_equal(state.obs[1], b1.obs[1])
+    np.testing.assert_array_equal(state.source, [1, 0, 0, 1, 1])
+    np.testing.assert_array_equal(state.episode_id, [5, 1, 2, 3, 4])
+
+
+def test_localisation_results_respect_episode_ids():
+    rng = np.random.default_rng(1)
+    state = buffer.init(3 * T, T, 25, 3, 4)
+    state, slots, ids = buffer.add(state, _episodes(rng, 3))
+    # A result for slot 0's old episode arrives after slot 0 was overwritten: stale.
+    state, _, _ = buffer.add(state, _episodes(rng, 1))
+    state, applied, stale = buffer.set_localisation(
+        state,
+        slots=jnp.array([0, 1, 2]),
+        episode_ids=jnp.array([0, 1, 2]),
+        t_fail=jnp.array([10, 20, 99]),
+        score=jnp.array([0.5, 0.7, 0.9]),
+        valid=jnp.array([True, True, False]),
+    )
+    np.testing.assert_array_equal(applied, [False, True, False])
+    np.testing.assert_array_equal(stale, [True, False, False])
+    np.testing.assert_array_equal(state.t_fail, [-1, 20, -1])
+    np.testing.assert_allclose(state.score, [0.0, 0.7, 0.0])
+
+
+# -- HER ---------------------------------------------------------------------------------------------
+
+
+def test_her_future_goals_come_from_the_same_episode_future():
+    rng = np.random.default_rng(2)
+    state = buffer.init(8 * T, T, 25, 3, 4)
+    state, _, _ = buffer.add(state, _episodes(rng, 8))
+    ep, t = buffer.sample_uniform(state, jax.random.key(0), 4096)
+
+    def reward(ag, g):
+        return -(jnp.linalg.norm(ag - g, axis=-1) > 0.05).astype(jnp.float32)
+
+    batch = her.make_batch(jax.random.key(1), state, ep, t, reward, her.HERConfig("future", 4))
+    ep, t = np.asarray(ep), np.asarray(t)
+    relabelled = np.asarray(batch.relabelled)
+    goal_step = np.asarray(batch.goal_step)
+    ag = np.asarray(state.achieved_goal)
+    assert abs(relabelled.mean() - 0.8) < 0.03
+    r = relabelled
+    assert np.all(goal_step[r] > t[r]) and np.all(goal_step[r] <= T)
+    np.testing.assert_array_equal(np.asarray(batch.goal)[r], ag[ep[r], goal_step[r]])
+    np.testing.assert_array_equal(np.asarray(batch.goal)[~r], np.asarray(state.desired_goal)[ep[~r]])
+    # Rewards are the env's function of (next achieved goal, goal); relabelling with the very next
+    # achieved goal must give reward 0.
+    expected = -(np.linalg.norm(ag[ep, t + 1] - np.asarray(batch.goal), axis=-1) > 0.05).astype(np.float32)
+    np.testing.assert_array_equal(np.asarray(batch.reward), expected.astype(np.float32))
+    nxt = r & (goal_step == t + 1)
+    assert nxt.sum() > 0 and np.all(np.asarray(batch.reward)[nxt] == 0.0)
+    # Future offsets cover the whole remaining episode (not just the next step).
+    assert (goal_step[r] - t[r]).max() > 25
+    np.testing.assert_array_equal(np.asarray(batch.next_obs), np.asarray(state.obs)[ep, t + 1])
+
+
+def test_her_final_and_none():
+    rng = np.random.default_rng(3)
+    state = buffer.init(4 * T, T, 25, 3, 4)
+    state, _, _ = buffer.add(state, _episodes(rng, 4))
+    ep, t = buffer.sample_uniform(state, jax.random.key(0), 512)
+    zero = lambda ag, g: jnp.zeros(ag.shape[:-1])  # noqa: E731
+    final = her.make_batch(jax.random.key(1), state, ep, t, zero, her.HERConfig("final", 4))
+    r = np.asarray(final.relabelled)
+    np.testing.assert_array_equal(
+        np.asarray(final.goal)[r], np.asarray(state.achieved_goal)[np.asarray(ep)[r], T]
+    )
+    none = her.make_batch(jax.random.key(1), state, ep, t, zero, her.HERConfig("none", 4))
+    assert not np.asarray(none.relabelled).any()
+    with pytest.raises(ValueError, match="unknown HER strategy"):
+        her.HERConfig("past")
+
+
+# -- normaliser and SAC pieces --------------------------------------------------------------------------
+
+
+def test_running_stats_match_numpy():
+    rng = np.random.default_rng(4)
+    stats = normalizer.init(3)
+    chunks = [rng.normal(loc=[1, -2, 5], scale=[0.1, 3, 10], size=(n, 3)) for n in (1, 7, 100, 1000)]
+    for c in chunks:
+        stats = normalizer.update(stats, jnp.asarray(c))
+    allx = np.concatenate(chunks)
+    np.testing.assert_allclose(stats.mean, allx.mean(0), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(stats.std, allx.std(0), rtol=1e-4)
+    z = normalizer.normalize(stats, jnp.asarray(allx[:5]), clip=5.0)
+    np.testing.assert_allclose(
+        z, np.clip((allx[:5] - allx.mean(0)) / allx.std(0), -5, 5), rtol=1e-3, atol=1e-3
+    )
+
+
+def test_tanh_gaussian_log_prob_matches_formula():
+    mean = jnp.array([[0.3, -1.2], [2.0, 0.0]])
+    log_std = jnp.array([[-0.5, 0.1], [0.0, -2.0]])
+    action, logp = sample_action(mean, log_std, jax.random.key(0))
+    pre = np.arctanh(np.clip(np.asarray(action, np.float64), -1 + 1e-7, 1 - 1e-7))
+    std = np.exp(np.asarray(log_std, np.float64))
+    gauss = -0.5 * ((pre - np.asarray(mean)) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi)
+    expected = (gauss - np.log(1 - np.tanh(pre) ** 2)).sum(-1)
+    np.testing.assert_allclose(logp, expected, rtol=1e-3, atol=1e-3)
+
+
+def test_sac_losses_match_hand_computation():
+    cfg = SACConfig(hidden=(8, 8), init_alpha=0.5, gamma=0.9)
+    nets = sac.make_nets(cfg, 2)
+    state = sac.init(nets, jax.random.key(0), 3, 2, cfg)
+    rng = np.random.default_rng(5)
+    b = 16
+    batch = sac.Batch(
+        x=jnp.asarray(rng.normal(size=(b, 3)), jnp.float32),
+        action=jnp.asarray(rng.uniform(-1, 1, (b, 2)), jnp.float32),
+        reward=jnp.asarray(-rng.integers(0, 2, b), jnp.float32),
+        next_x=jnp.asarray(rng.normal(size=(b, 3)), jnp.float32),
+        weight=jnp.asarray(rng.uniform(0.2, 1.0, b), jnp.float32),
+    )
+    key = jax.random.key(9)
+    loss, _ = sac.critic_loss(state.critic_params, nets, state, batch, key, cfg)
+    # By hand: sample a' from the actor at x', target = r + gamma (min Q'(x', a') - alpha log pi(a'|x')).
+    mean, log_std = nets.actor.apply(state.actor_params, batch.next_x)
+    a2, logp2 = sample_action(mean, log_std, key)
+    q_next = np.asarray(nets.critic.apply(state.target_critic_params, batch.next_x, a2))
+    target = np.asarray(batch.reward) + 0.9 * (q_next.min(0) - 0.5 * np.asarray(logp2))
+    q = np.asarray(nets.critic.apply(state.critic_params, batch.x, batch.action))
+    w = np.asarray(batch.weight)
+    expected = sum(0.5 * np.mean(w * (q[i] - target) ** 2) for i in range(2))
+    np.testing.assert_allclose(float(loss), expected, rtol=1e-5)
+    # Alpha loss: -E[log_alpha * (logp + target_entropy)] with target entropy -action_size.
+    logp = jnp.array([0.5, -1.0, 2.0])
+    np.testing.assert_allclose(
+        float(sac.alpha_loss(jnp.log(0.5), logp, -2.0)),
+        -np.log(0.5) * np.mean(np.asarray(logp) - 2.0),
+        rtol=1e-6,
+    )
+    # One update changes all parameters, keeps everything finite, moves the target by tau.
+    new, metrics, td = sac.update(nets, state, batch, key, cfg)
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+    assert td.shape == (b,)
+    leaf_old = jax.tree.leaves(state.target_critic_params)[0]
+    leaf_new_critic = jax.tree.leaves(new.critic_params)[0]
+    leaf_new_target = jax.tree.leaves(new.target_critic_params)[0]
+    np.testing.assert_allclose(
+        leaf_new_target, 0.995 * leaf_old + 0.005 * leaf_new_critic, rtol=1e-5, atol=1e-7
+    )
+
+
+# -- config --------------------------------------------------------------------------------------------
+
+
+def test_config_errors_are_clear():
+    with pytest.raises(ConfigError, match="unknown method 'nope'; valid: uniform, her"):
+        TrainConfig.for_method("nope")
+    bad = [
+        ({"env": "FetchDance"}, "env 'FetchDance' unknown"),
+        ({"num_envs": -1}, "num_envs must be > 0"),
+        ({"sac.batch_size": 10**7}, "exceeds replay_capacity"),
+        ({"sac.gamma": 1.5}, "sac.gamma must be in"),
+        ({"utd": 0.3, "num_envs": 1}, "whole number"),
+        ({"backend": "mjx", "collision": "original"}, "runs only on the mujoco backend"),
+    ]
+    for overrides, message in bad:
+        with pytest.raises(ConfigError, match=message):
+            TrainConfig.for_method("her", **overrides).validate()
+    with pytest.raises(ConfigError, match="unknown field sac.gama"):
+        TrainConfig.for_method("her", **{"sac.gama": 0.9})
+    with pytest.raises(ConfigError, match="expected an integer"):
+        TrainConfig.for_method("her", total_steps="lots")
+    cfg = TrainConfig.for_method("her", seeds="1,2", **{"sac.hidden": "64,64"})
+    assert cfg.seeds == (1, 2) and cfg.sac.hidden == (64, 64)
+    assert TrainConfig.from_dict(json.loads(cfg.to_json())) == cfg
+
+
+def test_cli_user_errors_are_one_line(capsys):
+    from mjx_vcf.cli import main
+
+    assert main(["train", "--method", "nope"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("mjx-vcf: error: unknown method")
+    assert main(["train", "--env", "FetchPush", "--num-envs", "0"]) == 2
+    assert "num_envs must be > 0" in capsys.readouterr().err
+    assert main(["eval", "/nonexistent/run"]) == 2
+    assert "not a run directory" in capsys.readouterr().err
+
+
+# -- a tiny training run ------------------------------------------------------------------------------
+
+
+def tiny_config(out_dir: str, **overrides) -> TrainConfig:
+    base = TrainConfig.for_method(
+        "her",
+        env="FetchReach",
+        backend="mujoco",
+        total_steps=600,
+        num_envs=2,
+        warmup_steps=100,
+        eval_every=200,
+        eval_episodes=4,
+        checkpoint_every=200,
+        replay_capacity=2000,
+        seeds=(1, 2),
+        out_dir=out_dir,
+        tensorboard=False,
+        progress=False,
+        **{"sac.hidden": (32, 32), "sac.batch_size": 32},
+    )
+    return dataclasses.replace(base, **overrides)
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    from mjx_vcf.train import Trainer
+
+    run_dir = str(tmp_path_factory.mktemp("tiny_run"))
+    summary = Trainer(tiny_config(run_dir), run_dir).run()
+    return run_dir, summary
+
+
+def _eval_rows(run_dir: str) -> list[tuple]:
+    rows = []
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        for line in f:
+            r = json.loads(line)
+            if r["kind"] == "eval":
+                rows.append((r["env_steps"], tuple(r["success_rate"]), tuple(r["mean_return"])))
+    return rows
+
+
+def _train_rows(run_dir: str) -> list[tuple]:
+    rows = []
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        for line in f:
+            r = json.loads(line)
+            if r["kind"] == "train":
+                rows.append((r["env_steps"], tuple(r["critic_loss"]), tuple(r["q_mean"])))
+    return rows
+
+
+def test_tiny_training_runs_with_finite_losses(tiny_run):
+    run_dir, summary = tiny_run
+    assert summary["env_steps_per_seed"] == 600
+    rows = _train_rows(run_dir)
+    assert [r[0] for r in rows] == [200, 400, 600]
+    losses = np.array([r[1] for r in rows])
+    assert np.all(np.isfinite(losses)) and np.all(losses[1:] > 0)
+    for name in ("config.json", "eval.csv", "learning_curve.png", "summary.json"):
+        assert os.path.exists(os.path.join(run_dir, name)), name
+    assert [r[0] for r in _eval_rows(run_dir)] == [0, 200, 400, 600]
+
+
+def test_checkpoint_resume_reproduces_the_uninterrupted_run(tiny_run, tmp_path):
+    from mjx_vcf.train import Trainer
+
+    full_dir, _ = tiny_run
+    part_dir = str(tmp_path / "part")
+    # Same run, stopped after its checkpoint at 400 steps...
+    Trainer(tiny_config(part_dir, total_steps=400), part_dir).run()
+    with open(os.path.join(part_dir, "config.json")) as f:
+        saved = json.load(f)
+    saved["total_steps"] = 600
+    with open(os.path.join(part_dir, "config.json"), "w") as f:
+        json.dump(saved, f)
+    # ...then resumed to 600: every logged number equals the uninterrupted run's.
+    Trainer(TrainConfig.from_dict(saved), part_dir).run(resume=True)
+    assert _eval_rows(part_dir) == _eval_rows(full_dir)
+    assert _train_rows(part_dir) == _train_rows(full_dir)
