@@ -81,47 +81,52 @@ def gymnasium_single_env(task: str, steps: int = 2000) -> float | None:
     return steps / (time.perf_counter() - t0)
 
 
+def _scripted_rollouts(env, states, task: str):
+    """Closed-loop scripted-controller rollouts of a batch: (actions [T, B, 4], success [B])."""
+    from envs import scripted
+
+    policy = scripted.scripted_policy(task)
+
+    def one(s):
+        actions, _, success = scripted.rollout(env, s, policy, env.max_episode_steps)
+        return actions, success[-1]
+
+    actions, success = jax.jit(jax.vmap(one))(states)
+    return jnp.swapaxes(actions, 0, 1), success
+
+
+def _replay(env, states, actions):
+    """Replay fixed actions [T, B, 4]: per-step grip position, achieved goal, success."""
+
+    def body(st, a):
+        st = jax.vmap(env.step)(st, a)
+        return st, (st.obs["observation"][:, :3], st.obs["achieved_goal"], st.info["is_success"])
+
+    return jax.jit(lambda s, acts: jax.lax.scan(body, s, acts)[1])(states, actions)
+
+
 def solver_sweep(task: str, settings: list[tuple[int, int]], batch: int, backend: str) -> list[dict]:
-    """Throughput and parity cost of solver settings (reference: the first setting)."""
-    try:
-        from envs import scripted
-    except ImportError:
-        scripted = None
+    """Throughput and parity cost of solver settings (reference: the first setting).
+
+    Every setting replays the *same* actions (the reference setting's scripted-controller
+    actions, which push the object) from the same resets, so the position errors are the
+    solver's doing; the closed-loop scripted success rate is measured under each setting too.
+    """
     results = []
     ref_traj = None
     ref_actions = None
     keys = jax.random.split(jax.random.key(42), batch)
     for iters, ls in settings:
         env = envs.make(task, backend=backend, solver_iterations=iters, ls_iterations=ls)
-        reset = jax.jit(jax.vmap(env.reset))
-        states = block(reset(keys))
+        states = block(jax.jit(jax.vmap(env.reset))(keys))
+        actions, closed_loop_success = _scripted_rollouts(env, states, task)
         if ref_actions is None:
-            if scripted is not None:
-                policy = scripted.scripted_policy(task)
-                t0 = time.perf_counter()
-                actions, _, success = jax.jit(
-                    jax.vmap(lambda s: scripted.rollout(env, s, policy, env.max_episode_steps)[::2])
-                )(states)
-                block(actions)
-                ref_actions = jnp.swapaxes(actions, 0, 1)  # [T, B, 4]
-            else:
-                ref_actions = jax.random.uniform(
-                    jax.random.key(3), (env.max_episode_steps, batch, 4), minval=-1, maxval=1
-                )
-
-        @jax.jit
-        def run(s, acts):
-            def body(st, a):
-                st = jax.vmap(env.step)(st, a)
-                return st, (st.obs["observation"][:, :3], st.obs["achieved_goal"], st.info["is_success"])
-
-            return jax.lax.scan(body, s, acts)
-
+            ref_actions = block(actions)
         t0 = time.perf_counter()
-        final, traj = block(run(states, ref_actions))
+        traj = block(_replay(env, states, ref_actions))
         t_first = time.perf_counter() - t0
         t0 = time.perf_counter()
-        block(run(states, ref_actions))
+        block(_replay(env, states, ref_actions))
         t = time.perf_counter() - t0
         grip, obj, succ = (np.asarray(x) for x in traj)
         row = {
@@ -131,6 +136,7 @@ def solver_sweep(task: str, settings: list[tuple[int, int]], batch: int, backend
             "env_steps_per_s": batch * env.max_episode_steps / t,
             "compile_s": max(0.0, t_first - t),
             "final_success_replayed_actions": float(succ[-1].mean()),
+            "scripted_success_closed_loop": float(np.asarray(closed_loop_success).mean()),
         }
         if ref_traj is None:
             ref_traj = (grip, obj)
@@ -144,12 +150,6 @@ def solver_sweep(task: str, settings: list[tuple[int, int]], batch: int, backend
                 obj_err_p95_m=float(np.percentile(eo, 95)),
                 obj_err_max_m=float(eo.max()),
             )
-        if scripted is not None:
-            policy = scripted.scripted_policy(task)
-            _, _, success = jax.jit(
-                jax.vmap(lambda s: scripted.rollout(env, s, policy, env.max_episode_steps))
-            )(states)
-            row["scripted_success_closed_loop"] = float(np.asarray(success).mean())
         results.append(row)
         print(f"[sweep] {task} {iters}/{ls}: {row}", flush=True)
     return results

@@ -123,12 +123,12 @@ class FetchEnv:
                 model.opt.tolerance = config.tolerance
         self.model: mujoco.MjModel = model
         self.index = model_index(model, self.task)
-        self.snapshot = load_snapshot(config.task, config.collision)
+        self.setup = load_snapshot(config.task, config.collision)
         physics_cls = MjxPhysics if backend == "mjx" else MujocoPhysics
-        self.physics: Physics = physics_cls(model, self.task, self.index, self.snapshot)
+        self.physics: Physics = physics_cls(model, self.task, self.index, self.setup)
         self.dt = float(model.opt.timestep * self.task.n_substeps)
-        self._initial_gripper_xpos = jnp.asarray(self.snapshot.initial_gripper_xpos, jnp.float32)
-        self._height_offset = jnp.float32(self.snapshot.height_offset)
+        self._initial_gripper_xpos = jnp.asarray(self.setup.initial_gripper_xpos, jnp.float32)
+        self._height_offset = jnp.float32(self.setup.height_offset)
 
     # -- gymnasium-compatible pieces ------------------------------------------------------------
     @property
@@ -235,6 +235,35 @@ class FetchEnv:
         """A state at step 0 from given physics (e.g. copied from a gymnasium env) and goal."""
         sensors = self.sensors_of(physics)
         return self._initial_state(physics, sensors, jnp.asarray(goal, jnp.float32), rng)
+
+    def fork(
+        self,
+        snapshot: Any,
+        goal: jax.Array,
+        step_count: jax.Array | int = 0,
+        observation: jax.Array | None = None,
+    ) -> State:
+        """A State continuing from a physics snapshot (see ``Physics.snapshot``) with ``goal``.
+
+        The verifier's fork point. ``step_count`` is where in the original episode it was taken
+        (the caller bounds the fork's own rollout). ``observation``, when given (the one recorded
+        at that step), replaces the observation recomputed from the restored physics: they differ
+        only where gymnasium reads stale kinematics (PickAndPlace, ~5e-4).
+        """
+        physics, sensors = self.physics.restore(snapshot)
+        state = self._initial_state(physics, sensors, jnp.asarray(goal, jnp.float32), None)
+        if observation is not None:
+            obs = dict(state.obs, observation=jnp.asarray(observation, jnp.float32))
+            if self.task.has_object:
+                obs["achieved_goal"] = obs["observation"][3:6]
+            else:
+                obs["achieved_goal"] = obs["observation"][:3]
+            state = state.replace(obs=obs, info={"is_success": self.is_success(obs["achieved_goal"], state.obs["desired_goal"])})
+        return state.replace(step_count=jnp.asarray(step_count, jnp.int32))
+
+    def snapshot(self, state: State) -> Any:
+        """Compact, storable fork point of a State's physics."""
+        return self.physics.snapshot(state.physics)
 
     def sensors_of(self, physics: Any) -> Sensors:
         """Sensors of an existing physics value without stepping it (host round trip for mujoco)."""

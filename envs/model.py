@@ -109,6 +109,9 @@ def build_spec(task: TaskSpec, collision: CollisionModel) -> mujoco.MjSpec:
     base_gid = mujoco.mj_name2id(original, mujoco.mjtObj.mjOBJ_GEOM, "robot0:base_link")
     base_verts = _mesh_body_frame_vertices(original, base_gid)
     lo, hi = base_verts.min(axis=0), base_verts.max(axis=0)
+    # Read before the loop below zeroes the mesh margins: the box keeps the mesh's 1 mm margin,
+    # without which it only touches the floor once the base has sunk into it (PARITY.md).
+    base_margin = float(original.geom_margin[base_gid])
 
     base_geom = None
     for geom in spec.geoms:
@@ -131,7 +134,7 @@ def build_spec(task: TaskSpec, collision: CollisionModel) -> mujoco.MjSpec:
         pos=[(hi[0] + lo[0]) / 2, (hi[1] + lo[1]) / 2, lo[2] + box_half_z],
         contype=_FLOOR_ONLY_BIT,
         conaffinity=0,
-        margin=base_geom.margin if base_geom.margin else 0.0,
+        margin=base_margin,
         solimp=list(base_geom.solimp),
         solref=list(base_geom.solref),
         mass=0.0,

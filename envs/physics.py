@@ -84,6 +84,10 @@ class Physics(Protocol):
 
     def step(self, physics: Any, action: jax.Array) -> tuple[Any, Sensors]: ...
 
+    def snapshot(self, physics: Any) -> Any: ...
+
+    def restore(self, snapshot: Any) -> tuple[Any, Sensors]: ...
+
     def to_mjdata(self, physics: Any) -> mujoco.MjData: ...
 
     def from_mjdata(self, data: mujoco.MjData) -> Any: ...
@@ -134,7 +138,7 @@ class MjxPhysics:
         self.model = model
         self.task = task
         self.index = index
-        self.snapshot = snapshot
+        self.setup = snapshot
         self.mx = mjx.put_model(model)
         # mj_resetData's defaults, built once on the host; reset() only overwrites a few fields.
         self._reset_template = mjx.make_data(self.mx)
@@ -177,7 +181,7 @@ class MjxPhysics:
         return mjx.com_pos(self.mx, d)
 
     def reset(self, object_xy: jax.Array) -> tuple[Any, Sensors]:
-        snap, dtype = self.snapshot, self._reset_template.qpos.dtype
+        snap, dtype = self.setup, self._reset_template.qpos.dtype
         qpos = jnp.asarray(snap.qpos, dtype)
         if self.task.has_object:
             a = self.index.object_qpos_adr
@@ -210,6 +214,23 @@ class MjxPhysics:
         if self.task.block_gripper:
             d = d.replace(qpos=d.qpos.at[self._fingers].set(0.0))
             d = self._refresh_kinematics(d)
+        return d, self._sensors(d)
+
+    # Fields that determine the future of an MJX state: everything mj_step reads that is not
+    # recomputed from qpos/qvel at its start.
+    _SNAPSHOT_FIELDS = ("time", "qpos", "qvel", "act", "qacc_warmstart", "ctrl", "mocap_pos", "mocap_quat")
+
+    def snapshot(self, physics: Any) -> dict[str, jax.Array]:
+        """Compact fork point (~75 floats instead of the whole mjx.Data), for storing every step."""
+        return {k: getattr(physics, k) for k in self._SNAPSHOT_FIELDS}
+
+    def restore(self, snapshot: dict[str, jax.Array]) -> tuple[Any, Sensors]:
+        """An mjx.Data continuing from ``snapshot``. The integration state is exact; positions and
+        frames are recomputed from qpos (after a step without the block-gripper callback, the live
+        data holds the kinematics of the last substep's start instead: PickAndPlace's first control
+        after a restore therefore reads a gripper pose one 2 ms substep fresher)."""
+        d = self._reset_template.replace(**snapshot)
+        d = self._refresh_kinematics(d)
         return d, self._sensors(d)
 
     def to_mjdata(self, physics: Any) -> mujoco.MjData:
@@ -251,7 +272,7 @@ class MujocoPhysics:
         self.model = model
         self.task = task
         self.index = index
-        self.snapshot = snapshot
+        self.setup = snapshot
         self.state_size = int(mujoco.mj_stateSize(model, _STATE_SPEC))
         self.physics_size = self.state_size + 7
         # A pool rather than threading.local: XLA runs callbacks on its own (non-Python) threads,
@@ -280,7 +301,7 @@ class MujocoPhysics:
 
     def _host_reset_into(self, data: mujoco.MjData, object_xy: np.ndarray):
         xy = np.asarray(object_xy).reshape(-1, 2)
-        m, snap = self.model, self.snapshot
+        m, snap = self.model, self.setup
         out_state = np.empty((xy.shape[0], self.physics_size))
         out_sensors = [[] for _ in range(8)]
         for b in range(xy.shape[0]):
@@ -377,6 +398,33 @@ class MujocoPhysics:
             vmap_method="broadcast_all",
         )
         return self._unpack(out)
+
+    def snapshot(self, physics: Any) -> jax.Array:
+        """The physics bits are already a compact, exact fork point."""
+        return physics
+
+    def restore(self, snapshot: jax.Array) -> tuple[Any, Sensors]:
+        """Exact: the bits carry the full integration state and the gripper pose the next control
+        reads; sensors come from a forward pass on the host."""
+        out = jax.pure_callback(
+            self._host_sensors_of,
+            self._result_shapes(snapshot.shape[:-1])[1:],
+            snapshot,
+            vmap_method="expand_dims",
+        )
+        return snapshot, Sensors(*out)
+
+    def _host_sensors_of(self, bits: np.ndarray):
+        lead = np.shape(bits)[:-1]
+        states = _bits_to_state(np.asarray(bits).reshape(-1, 2 * self.physics_size))
+        sensors = [[] for _ in range(8)]
+        with self._data() as data:
+            for b in range(states.shape[0]):
+                mujoco.mj_setState(self.model, data, states[b, : self.state_size], _STATE_SPEC)
+                mujoco.mj_forward(self.model, data)
+                for i, v in enumerate(self._host_sensors(data)):
+                    sensors[i].append(v)
+        return tuple(np.stack(v).astype(np.float32).reshape(*lead, *v[0].shape) for v in sensors)
 
     def to_mjdata(self, physics: Any) -> mujoco.MjData:
         """A fresh MjData holding this state, with a forward pass (for rendering / inspection)."""

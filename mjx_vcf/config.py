@@ -14,8 +14,9 @@ import typing
 from collections.abc import Callable
 from typing import Any
 
+from mjx_vcf.counterfactual import LOCALIZERS, CFConfig
 from mjx_vcf.replay.her import HER_STRATEGIES, HERConfig
-from mjx_vcf.replay.sampling import SamplerConfig
+from mjx_vcf.replay.sampling import SamplerConfig, sampler_for_method
 
 
 class ConfigError(ValueError):
@@ -46,6 +47,43 @@ class SACConfig:
     """Clip the TD target to [-1/(1-gamma), 0] (the range of sparse -1/0 returns). Off: plain SAC."""
     td_reduce: str = "mean"
     """How the twin critics' |TD errors| become one priority: 'mean' or 'max'."""
+
+
+@dataclasses.dataclass(frozen=True)
+class VLMSettings:
+    provider: str | None = None
+    """'anthropic', 'openai-compatible', 'replay' (recorded answers), 'geometric' or 'oracle'
+    (offline stand-ins, labelled as such in every log); None: no VLM configured."""
+    model: str | None = None
+    """Model id (provider default when None)."""
+    base_url: str | None = None
+    """Endpoint of an openai-compatible server (e.g. http://127.0.0.1:8000/v1)."""
+    cassette_dir: str | None = None
+    """Recorded answers for provider 'replay'."""
+    record_dir: str | None = None
+    """Record real answers here (cassettes, API keys scrubbed)."""
+    cache_dir: str | None = None
+    """Disk cache in front of the provider (hits are free)."""
+    per_call_cap_usd: float = 0.05
+    """Refuse any call whose estimated cost exceeds this (the paper's cap)."""
+    budget_usd: float = 10.0
+    """Run budget: once spent, no further calls (training continues on HER)."""
+    concurrency: int = 4
+    """Host worker threads making calls."""
+    min_success: float = 0.05
+    """Cold start: calls only once the rolling training success reaches this."""
+    keyframes: int = 5
+    """Frames per failed episode sent to the VLM."""
+    max_pending: int = 16
+    """Failed episodes waiting for answers at most (older ones are dropped, counted)."""
+
+    def __post_init__(self) -> None:
+        if self.per_call_cap_usd <= 0 or self.budget_usd < 0:
+            raise ValueError("vlm.per_call_cap_usd must be > 0 and vlm.budget_usd >= 0")
+        if self.concurrency < 1 or self.keyframes < 1 or self.max_pending < 1:
+            raise ValueError("vlm.concurrency, vlm.keyframes and vlm.max_pending must be >= 1")
+        if not 0.0 <= self.min_success <= 1.0:
+            raise ValueError(f"vlm.min_success must be in [0, 1], got {self.min_success}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +132,13 @@ class TrainConfig:
     """Hindsight relabelling."""
     sampler: SamplerConfig = SamplerConfig()
     """Replay sampler (uniform / PER variants)."""
+    localizer: str = "none"
+    """Failure localiser feeding Semantic PER / VLM-RB and the fork step: 'none', 'geometric'
+    (on device, every failed episode) or 'vlm' (host threads, needs vlm.provider)."""
+    cf: CFConfig = CFConfig()
+    """Counterfactual channel (verified-CF, VLM-CF, oracle-CF, geometric-CF, ablations)."""
+    vlm: VLMSettings = dataclasses.field(default_factory=lambda: VLMSettings())
+    """VLM provider for the 'vlm' localiser/proposer."""
     out_dir: str = "runs/default"
     """Run directory: config, logs, checkpoints, plots."""
     tensorboard: bool = True
@@ -173,6 +218,22 @@ class TrainConfig:
             problems.append(f"her.strategy {self.her.strategy!r} unknown; valid: {', '.join(HER_STRATEGIES)}")
         if self.norm_clip <= 0 or self.obs_clip <= 0:
             problems.append("norm_clip and obs_clip must be > 0")
+        if self.localizer not in LOCALIZERS:
+            problems.append(f"localizer {self.localizer!r} unknown; valid: {', '.join(LOCALIZERS)}")
+        if self.sampler.kind in ("semantic", "vlm-rb") and self.localizer == "none":
+            problems.append(f"sampler {self.sampler.kind!r} needs a localizer ('geometric' or 'vlm')")
+        needs_vlm = self.localizer == "vlm" or (self.cf.enabled and self.cf.proposer == "vlm")
+        if needs_vlm and self.vlm.provider is None:
+            problems.append(
+                f"method {self.method!r} needs a VLM provider: --set vlm.provider=anthropic (with "
+                "ANTHROPIC_API_KEY), openai-compatible (with vlm.base_url), or replay (with vlm.cassette_dir)"
+            )
+        if self.cf.enabled and self.cf.verifier.horizon != horizon:
+            problems.append(
+                f"cf.verifier.horizon must equal the episode horizon {horizon} (rollouts become replay episodes)"
+            )
+        if self.cf.enabled and self.cf.forks_per_round > self.num_envs:
+            problems.append(f"cf.forks_per_round {self.cf.forks_per_round} exceeds num_envs {self.num_envs}")
         if problems:
             raise ConfigError("; ".join(problems))
         return self
@@ -194,19 +255,38 @@ class TrainConfig:
 # ------------------------------------------------------------------------------------------------
 
 
-def _method_uniform(c: TrainConfig) -> TrainConfig:
-    return dataclasses.replace(c, her=HERConfig(strategy="none"), sampler=SamplerConfig(kind="uniform"))
+def _preset(
+    her_strategy: str, sampler: str, localizer: str = "none", channel: str = "none", proposer: str = "oracle"
+) -> Callable[[TrainConfig], TrainConfig]:
+    def apply(c: TrainConfig) -> TrainConfig:
+        return dataclasses.replace(
+            c,
+            her=HERConfig(strategy=her_strategy, k=4),
+            sampler=sampler_for_method(sampler),
+            localizer=localizer,
+            cf=dataclasses.replace(c.cf, channel=channel, proposer=proposer),
+        )
 
-
-def _method_her(c: TrainConfig) -> TrainConfig:
-    return dataclasses.replace(
-        c, her=HERConfig(strategy="future", k=4), sampler=SamplerConfig(kind="uniform")
-    )
+    return apply
 
 
 METHODS: dict[str, Callable[[TrainConfig], TrainConfig]] = {
-    "uniform": _method_uniform,
-    "her": _method_her,
+    # Sparse-reward baselines.
+    "uniform": _preset("none", "uniform"),
+    "her": _preset("future", "her"),
+    "per": _preset("none", "per"),
+    "her+per": _preset("future", "her+per"),
+    # Semantic PER and the additive VLM-RB mixture, over the same localiser output (geometric by
+    # default, runs offline; --set localizer=vlm with a provider for the VLM posterior).
+    "semantic-per": _preset("future", "semantic-per", "geometric"),
+    "semantic-per-full": _preset("future", "semantic-per-full", "geometric"),
+    "vlm-rb": _preset("future", "vlm-rb", "geometric"),
+    # Counterfactual channels, all on HER + Semantic PER as in the paper.
+    "oracle-cf": _preset("future", "semantic-per", "geometric", "verified", "oracle"),
+    "geometric-cf": _preset("future", "semantic-per", "geometric", "verified", "geometric"),
+    "verified-cf": _preset("future", "semantic-per", "vlm", "verified", "vlm"),
+    "vlm-cf": _preset("future", "semantic-per", "vlm", "goal", "vlm"),
+    "action-unverified": _preset("future", "semantic-per", "vlm", "action-unverified", "vlm"),
 }
 
 
@@ -228,9 +308,9 @@ def _coerce(tp: Any, value: Any, name: str) -> Any:
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
     if origin in (typing.Union, types.UnionType):
-        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
-            if type(None) in args:
-                return None
+        is_none = value is None or (isinstance(value, str) and value.lower() in ("none", "null"))
+        if is_none and type(None) in args:
+            return None
         for arg in args:
             if arg is type(None):
                 continue
@@ -294,37 +374,30 @@ def _from_dict(cls, data: dict[str, Any]):
         raise ConfigError(str(e)) from None
 
 
-def apply_overrides(config: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
-    """Return ``config`` with dotted-path overrides applied (``{"sac.gamma": 0.95, "env": "FetchReach"}``)."""
+def _override(obj: Any, overrides: dict[str, Any], prefix: str) -> Any:
+    hints = _field_types(type(obj))
+    known = {f.name for f in dataclasses.fields(obj)}
     nested: dict[str, dict[str, Any]] = {}
-    top: dict[str, Any] = {}
+    changes: dict[str, Any] = {}
     for key, value in overrides.items():
         head, _, rest = key.partition(".")
+        if head not in known:
+            raise ConfigError(f"unknown field {prefix}{key}" if prefix else f"unknown config field {key!r}")
         if rest:
             nested.setdefault(head, {})[rest] = value
         else:
-            top[key] = value
-    hints = _field_types(TrainConfig)
-    known = {f.name for f in dataclasses.fields(TrainConfig)}
-    changes: dict[str, Any] = {}
-    for key, value in top.items():
-        if key not in known:
-            raise ConfigError(f"unknown config field {key!r}")
-        changes[key] = _coerce(hints[key], value, key)
+            changes[head] = _coerce(hints[head], value, prefix + head)
     for head, sub in nested.items():
-        if head not in known or not dataclasses.is_dataclass(hints[head]):
-            raise ConfigError(f"unknown config section {head!r}")
-        current = getattr(config, head)
-        sub_cls = type(current)
-        sub_hints = _field_types(sub_cls)
-        sub_known = {f.name for f in dataclasses.fields(sub_cls)}
-        sub_changes = {}
-        for k, v in sub.items():
-            if k not in sub_known:
-                raise ConfigError(f"unknown field {head}.{k}")
-            sub_changes[k] = _coerce(sub_hints[k], v, f"{head}.{k}")
-        try:
-            changes[head] = dataclasses.replace(current, **sub_changes)
-        except ValueError as e:
-            raise ConfigError(f"{head}: {e}") from None
-    return dataclasses.replace(config, **changes)
+        current = changes.get(head, getattr(obj, head))
+        if not dataclasses.is_dataclass(current):
+            raise ConfigError(f"{prefix}{head} has no fields to set")
+        changes[head] = _override(current, sub, f"{prefix}{head}.")
+    try:
+        return dataclasses.replace(obj, **changes)
+    except ValueError as e:
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: {e}") from None
+
+
+def apply_overrides(config: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
+    """``config`` with dotted-path overrides applied (``{"sac.gamma": 0.95, "cf.verifier.horizon": 50}``)."""
+    return _override(config, overrides, "")

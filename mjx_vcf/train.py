@@ -26,7 +26,7 @@ import numpy as np
 from flax import struct
 
 import envs
-from mjx_vcf import checkpoint, normalizer, sac
+from mjx_vcf import checkpoint, counterfactual, normalizer, sac
 from mjx_vcf.config import ConfigError, TrainConfig
 from mjx_vcf.replay import buffer, her, sampling
 from mjx_vcf.runlog import RunLogger, plot_learning_curve
@@ -79,6 +79,8 @@ class Program:
         self.num_envs = config.num_envs
         self.updates_per_step = int(round(config.num_envs * config.utd))
         self.steps_per_round = config.num_envs * HORIZON
+        # Per-step physics snapshots are kept only when something forks from them.
+        self.needs_snapshots = config.cf.enabled
         self.run_rounds = jax.jit(self._run_rounds, static_argnums=(2,), donate_argnums=(0,))
         self.evaluate = jax.jit(self._evaluate, static_argnums=(2,))
         self.init_states = jax.jit(self._init_states)
@@ -203,13 +205,14 @@ class Program:
                 states,
             )
             updates = updates + jnp.where(learn, self.updates_per_step, 0)
-            record = (obs["observation"], obs["achieved_goal"], actions)
+            snap = jax.vmap(jax.vmap(self.env.snapshot))(env_states) if self.needs_snapshots else None
+            record = (obs["observation"], obs["achieved_goal"], actions, snap)
             return (states, next_env, env_steps, updates), (record, metrics, learn)
 
         (states, final_env, env_steps, updates), (records, metrics, learned) = jax.lax.scan(
             step, (states, env_states, progress.env_steps, progress.updates), (step_keys, upd_keys)
         )
-        obs_t, ag_t, act_t = records  # [T, S, N, ...]
+        obs_t, ag_t, act_t, snap_t = records  # [T, S, N, ...]
 
         def episode_major(x):  # [T, S, N, ...] -> [S, N, T, ...]
             return jnp.moveaxis(x, 0, 2)
@@ -223,20 +226,61 @@ class Program:
             action=episode_major(act_t),
         )
 
-        def insert(s: SeedState, b: buffer.EpisodeBatch) -> SeedState:
-            replay, slots, _ = buffer.add(s.replay, b)
-            replay = sampling.on_insert(replay, slots, c.sampler)
-            obs_stats = normalizer.update(s.obs_stats, jnp.clip(b.obs, -c.obs_clip, c.obs_clip))
-            goal_stats = normalizer.update(normalizer.update(s.goal_stats, b.desired_goal), b.achieved_goal)
-            return s.replace(replay=replay, obs_stats=obs_stats, goal_stats=goal_stats)
-
-        states = jax.vmap(insert)(states, batch)
+        if self.needs_snapshots:
+            final_snap = jax.vmap(jax.vmap(self.env.snapshot))(final_env)
+            snapshots = jax.tree.map(
+                lambda steps, last: jnp.concatenate([episode_major(steps), last[:, :, None]], axis=2),
+                snap_t,
+                final_snap,
+            )
+        else:
+            snapshots = None
+        success = final_env.info["is_success"]  # [S, N]
+        finish_keys = jax.vmap(lambda s: jax.random.fold_in(s.rng, 1))(states)
+        states, post = jax.vmap(self._finish_round)(states, batch, snapshots, success, finish_keys)
         n_learn = jnp.maximum(jnp.sum(learned), 1)
         round_metrics = jax.tree.map(lambda m: jnp.sum(m, axis=0) / n_learn, metrics)  # [S]
         round_metrics["train_success"] = jnp.mean(final_env.info["is_success"], axis=1)
         round_metrics["learning"] = jnp.broadcast_to(jnp.any(learned), (n_seeds,)).astype(jnp.float32)
+        round_metrics.update(post)
         progress = Progress(env_steps=env_steps, rounds=progress.rounds + 1, updates=updates)
         return (states, progress), round_metrics
+
+    def _finish_round(
+        self, s: SeedState, b: buffer.EpisodeBatch, snapshots: Any, success: jax.Array, key: jax.Array
+    ) -> tuple[SeedState, dict]:
+        """One seed's end of round: store the episodes, localise failures, run the on-device
+        counterfactual channel, update the normalisers."""
+        c = self.config
+        replay, slots, ids = buffer.add(s.replay, b)
+        replay = sampling.on_insert(replay, slots, c.sampler)
+        obs_stats = normalizer.update(s.obs_stats, jnp.clip(b.obs, -c.obs_clip, c.obs_clip))
+        goal_stats = normalizer.update(normalizer.update(s.goal_stats, b.desired_goal), b.achieved_goal)
+        metrics: dict[str, jax.Array] = {}
+        failed = success < 0.5
+        if c.localizer == "geometric" or c.cf.on_device:
+            t_fail, score = counterfactual.localise(c.env, b)
+        if c.localizer == "geometric":
+            replay, applied, _ = buffer.set_localisation(replay, slots, ids, t_fail, score, failed)
+            replay = sampling.on_localisation(replay, slots, applied, c.sampler)
+            metrics["localised"] = jnp.sum(applied).astype(jnp.float32)
+        if c.cf.on_device:
+            active = jnp.mean(success) >= c.cf.min_success
+            rnd = counterfactual.Round(
+                episodes=b, snapshots=snapshots, success=success, slots=slots, episode_ids=ids
+            )
+            out = counterfactual.on_device_channel(self.env, key, rnd, t_fail, c.cf, active)
+            replay, cf_slots, _ = buffer.add(replay, out.episodes, out.mask, buffer.SOURCE_COUNTERFACTUAL)
+            replay = sampling.on_insert(replay, cf_slots, c.sampler)
+            metrics["cf_proposals"] = out.proposals.astype(jnp.float32)
+            metrics["cf_accepted"] = out.accepted.astype(jnp.float32)
+            metrics["cf_written"] = jnp.sum(out.mask).astype(jnp.float32)
+        if c.cf.enabled:
+            stored = replay.episode_id >= 0
+            metrics["cf_buffer_share"] = jnp.sum(
+                stored & (replay.source == buffer.SOURCE_COUNTERFACTUAL)
+            ) / jnp.maximum(jnp.sum(stored), 1)
+        return s.replace(replay=replay, obs_stats=obs_stats, goal_stats=goal_stats), metrics
 
     def _run_rounds(self, states: SeedState, progress: Progress, n_rounds: int):
         (states, progress), metrics = jax.lax.scan(self._round, (states, progress), None, length=n_rounds)
@@ -364,7 +408,7 @@ class Trainer:
                 log.write(
                     "train",
                     env_steps,
-                    **{k: np.asarray(v)[-1] for k, v in metrics.items()},
+                    **{k: np.asarray(v).mean(axis=0) for k, v in metrics.items()},
                     chunk_seconds=dt,
                     sps=n * p.steps_per_round * len(c.seeds) / dt,
                     updates=int(progress.updates),

@@ -1,0 +1,186 @@
+"""Credit assignment on finished episodes, on device: failure localisation and the counterfactual
+channels that turn failed episodes into extra replay episodes.
+
+Channels (``CFConfig.channel``):
+
+* ``verified``: action proposals -> :func:`verifier.verify` on forks -> only accepted rollouts
+  enter replay (verified-CF, oracle-CF, geometric-CF differ only in the proposer).
+* ``action-unverified``: the same proposals' rollouts enter replay whether or not the reward
+  fired (the ablation that isolates what verification buys).
+* ``goal``: a proposed corrective goal relabels the failed episode itself (reward recomputed by
+  the sampler from the env's reward function), after the teleport gate only (VLM-CF).
+
+Proposers that run here, inside the jitted training program: ``oracle`` (the task's scripted
+controller run closed-loop from the fork: privileged state) and ``geometric`` (hand-designed
+rules from the fork-step observation). VLM proposers run on host threads and enter through
+:mod:`mjx_vcf.vlm_channel`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mjx_vcf import verifier
+from mjx_vcf.replay import buffer
+from mjx_vcf.vlm import geometric
+
+CHANNELS = ("none", "verified", "action-unverified", "goal")
+PROPOSERS = ("oracle", "geometric", "vlm")
+LOCALIZERS = ("none", "geometric", "vlm")
+
+
+@dataclasses.dataclass(frozen=True)
+class CFConfig:
+    channel: str = "none"
+    """'none', 'verified', 'action-unverified' or 'goal' (see the module docstring)."""
+    proposer: str = "oracle"
+    """Who proposes: 'oracle' (scripted controller from the fork), 'geometric' (hand-designed
+    rules) or 'vlm' (a VLM provider on host threads; needs a configured provider)."""
+    forks_per_round: int = 4
+    """Failed episodes per seed and round that get proposals (the others fall back to HER)."""
+    candidates: int = 4
+    """Best-of-P: candidates verified per fork (the proposal plus P-1 perturbations)."""
+    perturbation: float = 0.15
+    """Std of the Gaussian action noise that makes the extra candidates."""
+    fork_at: str = "t_fail"
+    """Fork at the localised failure step ('t_fail') or at the episode start ('start')."""
+    min_success: float = 0.0
+    """Cold start: proposals only once the seed's training success rate reaches this (the paper
+    advises 0.05-0.10 for VLM calls; on-device proposers cost no API money, default 0)."""
+    goal_reach: float = 0.15
+    """'goal' channel with the geometric proposer: how far (m) the corrective goal moves the
+    fork-step achieved goal towards the desired goal."""
+    verifier: verifier.VerifierConfig = verifier.VerifierConfig()
+    """Rollout horizon, acceptance rule, padding and the teleport gate."""
+
+    def __post_init__(self) -> None:
+        if self.channel not in CHANNELS:
+            raise ValueError(f"unknown counterfactual channel {self.channel!r}; valid: {', '.join(CHANNELS)}")
+        if self.proposer not in PROPOSERS:
+            raise ValueError(f"unknown proposer {self.proposer!r}; valid: {', '.join(PROPOSERS)}")
+        if self.fork_at not in ("t_fail", "start"):
+            raise ValueError(f"fork_at must be 't_fail' or 'start', got {self.fork_at!r}")
+        if self.forks_per_round < 1 or self.candidates < 1:
+            raise ValueError("forks_per_round and candidates must be >= 1")
+        if self.perturbation < 0:
+            raise ValueError(f"perturbation must be >= 0, got {self.perturbation}")
+        if not 0.0 <= self.min_success <= 1.0:
+            raise ValueError(f"min_success must be in [0, 1], got {self.min_success}")
+        if self.channel == "goal" and self.proposer == "oracle":
+            raise ValueError("the 'goal' channel needs a goal proposer: 'geometric' or 'vlm'")
+
+    @property
+    def enabled(self) -> bool:
+        return self.channel != "none"
+
+    @property
+    def on_device(self) -> bool:
+        return self.enabled and self.proposer != "vlm"
+
+
+@struct.dataclass
+class Round:
+    """A finished episode round of one seed (leading axis N envs)."""
+
+    episodes: buffer.EpisodeBatch  # [N] T+1 obs/ag, T actions
+    snapshots: Any  # [N, T+1, ...] physics snapshots at every obs step
+    success: jax.Array  # [N] final-step is_success
+    slots: jax.Array  # [N] replay slots the episodes went to
+    episode_ids: jax.Array  # [N]
+
+
+def geometric_score(achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array:
+    """Episode-level score in [0, 1] from geometry alone: the fraction of the initial
+    achieved-to-desired distance the episode closed at its best (the stand-in for a VLM's
+    trajectory score that the VLM-RB baseline mixes in)."""
+    d = jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
+    return jnp.clip(1.0 - jnp.min(d) / jnp.maximum(d[0], 1e-6), 0.0, 1.0)
+
+
+def localise(task: str, episodes: buffer.EpisodeBatch) -> tuple[jax.Array, jax.Array]:
+    """Geometric (t_fail [N] in 0..T, score [N]) of a batch of episodes."""
+    loc = functools.partial(geometric.geometric_localise, task=task)
+    t_fail = jax.vmap(loc)(episodes.obs, episodes.achieved_goal, episodes.desired_goal)
+    score = jax.vmap(geometric_score)(episodes.achieved_goal, episodes.desired_goal)
+    return t_fail, score
+
+
+def select_forks(
+    rng: jax.Array, rnd: Round, t_fail: jax.Array, config: CFConfig, active: jax.Array
+) -> tuple[verifier.Forks, jax.Array]:
+    """Up to ``forks_per_round`` failed episodes, chosen at random; returns (forks, episode index)."""
+    n = rnd.success.shape[0]
+    k = min(config.forks_per_round, n)
+    failed = (rnd.success < 0.5) & active
+    # Random order among failed episodes first; successes sort last and come out invalid.
+    key = jnp.where(failed, jax.random.uniform(rng, (n,)), 2.0)
+    idx = jnp.argsort(key)[:k]
+    step = (
+        jnp.zeros((k,), jnp.int32)
+        if config.fork_at == "start"
+        else jnp.clip(t_fail[idx], 0, rnd.episodes.action.shape[1] - 1)
+    )
+    snapshot = jax.tree.map(lambda x: x[idx, step], rnd.snapshots)
+    forks = verifier.Forks(
+        snapshot=snapshot,
+        observation=rnd.episodes.obs[idx, step],
+        goal=rnd.episodes.desired_goal[idx],
+        step=step,
+        valid=failed[idx],
+    )
+    return forks, idx
+
+
+def propose_and_verify(
+    env: Any, rng: jax.Array, forks: verifier.Forks, config: CFConfig
+) -> verifier.VerifyResult:
+    """On-device proposals for ``forks`` and their verification rollouts."""
+    vc = config.verifier
+    k_noise, k_pert = jax.random.split(rng)
+    if config.proposer == "oracle":
+        from envs import scripted
+
+        policy = scripted.scripted_policy(env.name)
+        return verifier.verify_policy(env, forks, policy, config.candidates, k_noise, config.perturbation, vc)
+    if config.proposer == "geometric":
+        plan = functools.partial(geometric.geometric_actions, task=env.name, horizon=vc.horizon)
+        base = jax.vmap(plan)(forks.observation, forks.goal)
+        return verifier.verify(
+            env, forks, verifier.perturb(base, config.candidates, k_pert, config.perturbation), vc
+        )
+    raise ValueError(f"proposer {config.proposer!r} does not run on device")
+
+
+@struct.dataclass
+class ChannelOutput:
+    episodes: buffer.EpisodeBatch  # [K] counterfactual episodes to write
+    mask: jax.Array  # [K] which to write
+    proposals: jax.Array  # () forks that got proposals
+    accepted: jax.Array  # () forks whose proposal passed the gate (verifier or teleport)
+
+
+def on_device_channel(
+    env: Any, rng: jax.Array, rnd: Round, t_fail: jax.Array, config: CFConfig, active: jax.Array
+) -> ChannelOutput:
+    """The configured channel for one seed's finished round (on-device proposers only)."""
+    k_sel, k_prop = jax.random.split(rng)
+    forks, idx = select_forks(k_sel, rnd, t_fail, config, active)
+    if config.channel == "goal":
+        ag_t = rnd.episodes.achieved_goal[idx, forks.step]
+        cfg = dataclasses.replace(geometric.DEFAULT_CONFIG, reach=config.goal_reach)
+        goal = jax.vmap(lambda a, g: geometric.geometric_goal(a, g, cfg))(ag_t, forks.goal)
+        passes = verifier.teleport_gate(goal, forks.goal, config.verifier.teleport_rho) & forks.valid
+        failed_eps = jax.tree.map(lambda x: x[idx], rnd.episodes)
+        episodes = failed_eps.replace(desired_goal=goal)
+        return ChannelOutput(episodes, passes, jnp.sum(forks.valid), jnp.sum(passes))
+    result = propose_and_verify(env, k_prop, forks, config)
+    # 'verified' writes only accepted rollouts; 'action-unverified' writes the rollout whatever
+    # happened (the best accepted candidate where there is one, else candidate 0).
+    mask = result.any_accepted if config.channel == "verified" else forks.valid
+    return ChannelOutput(result.episodes, mask, jnp.sum(forks.valid), jnp.sum(result.any_accepted))
