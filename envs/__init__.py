@@ -6,6 +6,11 @@ lists the registry.
 
 from __future__ import annotations
 
+import os
+
+# Headless rendering: the GL backend must be chosen before mujoco is first imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 from envs.base import EnvConfig, FetchEnv, State
 from envs.tasks import TASKS
 

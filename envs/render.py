@@ -60,7 +60,9 @@ class Renderer:
         physics, goal = jax.device_get((state.physics, state.obs["desired_goal"]))
         data = self.env.physics.to_mjdata(physics)
         # gymnasium's _render_callback: target0 follows the goal, offset by site 0's displacement.
-        sites_offset = data.site_xpos - self.model.site_pos
+        # The offset comes from the env's untouched model: this renderer's copy holds the
+        # previous frame's target position.
+        sites_offset = data.site_xpos - self.env.model.site_pos
         self.model.site_pos[self._target_site] = np.asarray(goal, np.float64) - sites_offset[0]
         mujoco.mj_forward(self.model, data)
         self._renderer.update_scene(data, camera=self._camera(camera))

@@ -76,11 +76,13 @@ class VLMSettings:
     """Frames per failed episode sent to the VLM."""
     max_pending: int = 16
     """Failed episodes waiting for answers at most (older ones are dropped, counted)."""
+    max_per_round: int = 2
+    """Failed episodes per seed and round the training program hands to the host."""
 
     def __post_init__(self) -> None:
         if self.per_call_cap_usd <= 0 or self.budget_usd < 0:
             raise ValueError("vlm.per_call_cap_usd must be > 0 and vlm.budget_usd >= 0")
-        if self.concurrency < 1 or self.keyframes < 1 or self.max_pending < 1:
+        if self.concurrency < 1 or self.keyframes < 1 or self.max_pending < 1 or self.max_per_round < 1:
             raise ValueError("vlm.concurrency, vlm.keyframes and vlm.max_pending must be >= 1")
         if not 0.0 <= self.min_success <= 1.0:
             raise ValueError(f"vlm.min_success must be in [0, 1], got {self.min_success}")

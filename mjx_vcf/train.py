@@ -79,8 +79,10 @@ class Program:
         self.num_envs = config.num_envs
         self.updates_per_step = int(round(config.num_envs * config.utd))
         self.steps_per_round = config.num_envs * HORIZON
+        # VLM work happens on host threads between chunks (mjx_vcf.vlm_channel).
+        self.host_vlm = config.localizer == "vlm" or (config.cf.enabled and config.cf.proposer == "vlm")
         # Per-step physics snapshots are kept only when something forks from them.
-        self.needs_snapshots = config.cf.enabled
+        self.needs_snapshots = config.cf.enabled or self.host_vlm
         self.run_rounds = jax.jit(self._run_rounds, static_argnums=(2,), donate_argnums=(0,))
         self.evaluate = jax.jit(self._evaluate, static_argnums=(2,))
         self.init_states = jax.jit(self._init_states)
@@ -275,6 +277,12 @@ class Program:
             metrics["cf_proposals"] = out.proposals.astype(jnp.float32)
             metrics["cf_accepted"] = out.accepted.astype(jnp.float32)
             metrics["cf_written"] = jnp.sum(out.mask).astype(jnp.float32)
+        if self.host_vlm:
+            from mjx_vcf.vlm_channel import select_for_host
+
+            metrics["vlm_out"] = select_for_host(
+                jax.random.fold_in(key, 7), b, snapshots, success, slots, ids, c.vlm.max_per_round
+            )
         if c.cf.enabled:
             stored = replay.episode_id >= 0
             metrics["cf_buffer_share"] = jnp.sum(
@@ -382,6 +390,11 @@ class Trainer:
                 env=c.env,
                 method=c.method,
             )
+        channel = None
+        if p.host_vlm:
+            from mjx_vcf.vlm_channel import HostVLMChannel
+
+            channel = HostVLMChannel(p)
         t_start = time.time()
         last_success = None
         compile_s = 0.0
@@ -396,8 +409,14 @@ class Trainer:
                 n = min(self.rounds_per_eval, self.total_rounds - done)
                 t0 = time.time()
                 states, progress, metrics = p.run_rounds(states, progress, n)
+                vlm_out = metrics.pop("vlm_out", None)
                 metrics = jax.device_get(metrics)
                 dt = time.time() - t0
+                vlm_metrics: dict[str, float] = {}
+                if channel is not None:
+                    channel.collect(vlm_out)
+                    states, vlm_metrics = channel.apply(states, jax.random.fold_in(jax.random.PRNGKey(c.seeds[0]), int(progress.rounds)))
+                    vlm_metrics.update(channel.as_dict())
                 env_steps = int(progress.env_steps)
                 if done == 0 or (n != self.rounds_per_eval and compile_s == 0.0):
                     compile_s = dt  # first call of this chunk length includes compilation
@@ -409,6 +428,7 @@ class Trainer:
                     "train",
                     env_steps,
                     **{k: np.asarray(v).mean(axis=0) for k, v in metrics.items()},
+                    **vlm_metrics,
                     chunk_seconds=dt,
                     sps=n * p.steps_per_round * len(c.seeds) / dt,
                     updates=int(progress.updates),
@@ -429,6 +449,8 @@ class Trainer:
                     self._save(states, progress, eval_index, wall)
         finally:
             log.close()
+            if channel is not None:
+                channel.close()
         wall = wall_before + time.time() - t_start
         plot = plot_learning_curve(self.run_dir, f"{c.env} / {c.method} ({len(c.seeds)} seeds)")
         summary = {
