@@ -100,6 +100,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_vlm(args: argparse.Namespace) -> int:
+    from mjx_vcf.vlm import probe
+
+    return int(probe.main(args.args) or 0)
+
+
 def _load_run(run_dir: str) -> TrainConfig:
     path = os.path.join(run_dir, "config.json")
     if not os.path.exists(path):
@@ -174,6 +180,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(prog="mjx-vcf", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
+
+    v = sub.add_parser("vlm", help="VLM tools (probe: the Table-1 style prompt study)")
+    v.add_argument("tool", choices=["probe"])
+    v.add_argument("args", nargs=argparse.REMAINDER, help="arguments of the tool (see `mjx-vcf vlm probe --help`)")
+    v.set_defaults(func=cmd_vlm)
 
     d = sub.add_parser("demo", help="the embedded default job: SAC+HER on FetchReach, 3 seeds, 20k steps")
     d.add_argument("--out", help="run directory (default runs/demo)")
