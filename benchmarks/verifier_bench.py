@@ -19,7 +19,6 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 
@@ -99,13 +98,7 @@ def batched(env, total: int, forks_per_call: int) -> dict[str, float]:
     p = max(1, total // e)
     keys = jax.random.split(jax.random.key(0), e)
     states = block(jax.jit(jax.vmap(env.reset))(keys))
-    forks = verifier.Forks(
-        snapshot=jax.vmap(env.snapshot)(states),
-        observation=states.obs["observation"],
-        goal=states.obs["desired_goal"],
-        step=jnp.zeros(e, jnp.int32),
-        valid=jnp.ones(e, bool),
-    )
+    forks = verifier.forks_of(env, states)
     proposals = jax.random.uniform(jax.random.key(1), (e, p, HORIZON, 4), minval=-1, maxval=1)
     run = jax.jit(lambda f, q: verifier.verify(env, f, q))
     t0 = time.perf_counter()

@@ -172,6 +172,18 @@ def _results(forks: Forks, start: Any, actions, obs, ag, rewards, config: Verifi
     )
 
 
+def forks_of(env: Any, states: Any, valid: jax.Array | None = None) -> Forks:
+    """Forks at the current step of a batch of live env States ([E]), keeping their goals."""
+    e = states.step_count.shape[0]
+    return Forks(
+        snapshot=jax.vmap(env.snapshot)(states),
+        observation=states.obs["observation"],
+        goal=states.obs["desired_goal"],
+        step=states.step_count.astype(jnp.int32),
+        valid=jnp.ones((e,), bool) if valid is None else valid,
+    )
+
+
 def fork_states(env: Any, forks: Forks) -> Any:
     """Env States at the fork points ([E])."""
     return jax.vmap(env.fork)(forks.snapshot, forks.goal, forks.step, forks.observation)

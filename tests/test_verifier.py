@@ -20,13 +20,7 @@ E = 4
 def push(make_env):
     env = make_env("FetchPush", backend="mujoco")
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(11), E))
-    forks = verifier.Forks(
-        snapshot=jax.vmap(env.snapshot)(states),
-        observation=states.obs["observation"],
-        goal=states.obs["desired_goal"],
-        step=jnp.zeros(E, jnp.int32),
-        valid=jnp.ones(E, bool),
-    )
+    forks = verifier.forks_of(env, states)
     run_policy = jax.jit(
         lambda f, k: verifier.verify_policy(env, f, scripted.scripted_policy("FetchPush"), 2, k, 0.1)
     )
