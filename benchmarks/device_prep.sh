@@ -6,6 +6,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 grep -qx '/.whl/' .git/info/exclude || echo '/.whl/' >> .git/info/exclude
 grep -qx '/.devpkgs/' .git/info/exclude || echo '/.devpkgs/' >> .git/info/exclude
+grep -qx '/.devcache/' .git/info/exclude || echo '/.devcache/' >> .git/info/exclude
+mkdir -p .devcache
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
   --platform manylinux2014_x86_64 --platform manylinux1_x86_64 -d .whl \
