@@ -16,9 +16,9 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from mjx_vcf.runlog import read_evals  # noqa: E402
+from mjx_vcf.runlog import read_evals
 
 
 def main() -> None:
@@ -72,7 +72,8 @@ def main() -> None:
             f.write(
                 f"| {n} | {first if first is not None else 'never'} | {', '.join(f'{v:.2f}' for v in final)} | {wall:.0f} | {device} |\n"
             )
-    print(open(args.out + ".md").read())
+    with open(args.out + ".md") as f:
+        print(f.read())
 
 
 if __name__ == "__main__":
