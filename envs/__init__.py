@@ -12,6 +12,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from envs.base import EnvConfig, FetchEnv, State
+from envs.gym_registration import register_gymnasium as register_gymnasium  # mjx_vcf/Fetch*-v4 ids
 from envs.tasks import TASKS
 
 
