@@ -258,7 +258,9 @@ class FetchEnv:
                 obs["achieved_goal"] = obs["observation"][3:6]
             else:
                 obs["achieved_goal"] = obs["observation"][:3]
-            state = state.replace(obs=obs, info={"is_success": self.is_success(obs["achieved_goal"], state.obs["desired_goal"])})
+            state = state.replace(
+                obs=obs, info={"is_success": self.is_success(obs["achieved_goal"], state.obs["desired_goal"])}
+            )
         return state.replace(step_count=jnp.asarray(step_count, jnp.int32))
 
     def snapshot(self, state: State) -> Any:

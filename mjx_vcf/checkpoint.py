@@ -1,21 +1,35 @@
 """Orbax checkpoints of the whole training state (learners, replay buffers, RNG, counters).
 
-Writes are synchronous (the next training chunk donates the arrays being saved) and atomic: orbax
-writes into a temporary directory and renames it when complete, and marks finished checkpoints
-with ``commit_success.txt``. :func:`restore_latest` walks back from the newest step and skips any
-directory that is partial or unreadable, saying so, so a kill during a write costs at most one
-checkpoint interval.
+Writes are synchronous (the next training chunk donates the arrays being saved). A checkpoint is
+*complete* once orbax has renamed its temporary directory into place (``commit_success.txt``)
+and ``meta.json`` (counters, config and a CRC-32 of every array) has been renamed in beside it;
+both renames are atomic, so a kill at any moment leaves either a complete checkpoint or one that
+:func:`restore_latest` recognises as incomplete. Older checkpoints are deleted only after a newer
+one is complete, so a kill during a save costs at most one checkpoint interval, whatever
+``keep``. :func:`restore_latest` walks back from the newest step and skips, saying why, any
+directory that is partial, unreadable or whose arrays no longer match their checksums (bit rot
+that orbax itself would restore silently); orbax's leftover temporary directories are reported
+and removed. A step saved again (the run resumed from an earlier checkpoint) replaces whatever an
+interrupted save left there.
+
+Test-only kill points (``MJX_VCF_FAULT=kill_ckpt_{write,commit,meta}@ROUND``) live in
+:mod:`mjx_vcf.faults`.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import sys
+import zlib
 from typing import Any
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
+
+from mjx_vcf import faults
 
 CHECKPOINT_DIR = "checkpoints"
 
@@ -24,27 +38,82 @@ class NoCheckpointError(RuntimeError):
     """The run directory holds no readable checkpoint."""
 
 
-def _manager(run_dir: str, keep: int) -> ocp.CheckpointManager:
+def _manager(run_dir: str) -> ocp.CheckpointManager:
+    # Retention is ours (_prune, after meta.json is written), not orbax's: orbax would delete the
+    # previous checkpoint before this one is complete by our definition.
     return ocp.CheckpointManager(
         os.path.abspath(os.path.join(run_dir, CHECKPOINT_DIR)),
-        options=ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=False, create=True),
+        options=ocp.CheckpointManagerOptions(
+            max_to_keep=None, enable_async_checkpointing=False, create=True, cleanup_tmp_directories=True
+        ),
     )
+
+
+def _say(message: str) -> None:
+    print(f"[checkpoint] {message}", file=sys.stderr, flush=True)
+
+
+def fingerprint(tree: Any) -> dict[str, str] | None:
+    """``{tree path: "dtype shape crc32"}`` of every leaf; None when some array is not fully
+    addressable from this process (multi-host), where a host-side checksum cannot be taken."""
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    if any(isinstance(x, jax.Array) and not x.is_fully_addressable for _, x in leaves):
+        return None
+    out = {}
+    for path, x in leaves:
+        a = np.asarray(jax.device_get(x))
+        crc = zlib.crc32(np.ascontiguousarray(a).reshape(-1).view(np.uint8))
+        out[jax.tree_util.keystr(path)] = f"{a.dtype.str} {a.shape} {crc:08x}"
+    return out
 
 
 def save(run_dir: str, step: int, tree: Any, meta: dict[str, Any], keep: int = 2) -> str:
     """Save ``tree`` as checkpoint ``step`` with JSON metadata beside it; returns its path."""
-    mngr = _manager(run_dir, keep)
+    root = os.path.abspath(os.path.join(run_dir, CHECKPOINT_DIR))
+    path = os.path.join(root, str(step))
+    if os.path.exists(path) and jax.process_index() == 0:
+        # Only a step after the one resumed from is ever saved, so this is what an interrupted
+        # save (or a checkpoint restore_latest skipped as unreadable) left behind.
+        _say(
+            f"replacing step {step} left by an interrupted save ({'complete' if is_complete(path) else 'incomplete'})"
+        )
+        shutil.rmtree(path)
+    mngr = _manager(run_dir)
+    faults.checkpoint_phase("write", step, root)
     mngr.save(step, args=ocp.args.StandardSave(tree), force=True)
     mngr.wait_until_finished()
-    path = os.path.join(run_dir, CHECKPOINT_DIR, str(step))
+    mngr.close()
+    faults.checkpoint_phase("commit", step, root)
+    meta = {**meta, "checksums": fingerprint(tree)}
     with open(os.path.join(path, "meta.json.tmp"), "w") as f:
         json.dump(meta, f)
+        f.flush()
+        os.fsync(f.fileno())
+    faults.checkpoint_phase("meta", step, root)
     os.replace(os.path.join(path, "meta.json.tmp"), os.path.join(path, "meta.json"))
-    mngr.close()
+    if jax.process_index() == 0:
+        _prune(run_dir, keep)
     return path
 
 
-def _complete(path: str) -> bool:
+def _prune(run_dir: str, keep: int) -> None:
+    """Delete complete checkpoints beyond the newest ``keep`` and incomplete ones older than the
+    newest complete one (leftovers of interrupted saves)."""
+    all_steps = steps(run_dir)
+    complete = [s for s in all_steps if is_complete(_path(run_dir, s))]
+    if not complete:
+        return
+    kept = set(complete[-keep:])
+    for s in all_steps:
+        if s not in kept and s < complete[-1]:
+            shutil.rmtree(_path(run_dir, s), ignore_errors=True)
+
+
+def _path(run_dir: str, step: int) -> str:
+    return os.path.join(run_dir, CHECKPOINT_DIR, str(step))
+
+
+def is_complete(path: str) -> bool:
     return os.path.exists(os.path.join(path, "commit_success.txt")) and os.path.exists(
         os.path.join(path, "meta.json")
     )
@@ -57,35 +126,55 @@ def steps(run_dir: str) -> list[int]:
     return sorted(int(n) for n in os.listdir(root) if n.isdigit())
 
 
+def _mismatches(tree: Any, checksums: dict[str, str] | None) -> list[str]:
+    """Tree paths whose restored bytes differ from the checksums saved with them."""
+    if checksums is None:  # saved without checksums (multi-host, or an older checkpoint)
+        return []
+    now = fingerprint(tree) or {}
+    return [k for k in sorted(set(now) | set(checksums)) if now.get(k) != checksums.get(k)]
+
+
 def restore_latest(run_dir: str, abstract_tree: Any) -> tuple[int, Any, dict[str, Any]]:
-    """(step, tree, meta) of the newest complete, readable checkpoint."""
+    """(step, tree, meta) of the newest complete, readable checkpoint whose arrays match their
+    checksums; every directory skipped on the way is reported on stderr with the reason."""
+    root = os.path.join(run_dir, CHECKPOINT_DIR)
+    for name in sorted(os.listdir(root)) if os.path.isdir(root) else []:
+        if faults.ORBAX_TMP_MARKER in name:
+            _say(f"ignoring {os.path.join(root, name)}: partial write of an interrupted save (removed)")
     candidates = steps(run_dir)
     if not candidates:
-        raise NoCheckpointError(f"no checkpoint in {os.path.join(run_dir, CHECKPOINT_DIR)}")
-    mngr = _manager(run_dir, keep=max(2, len(candidates)))
+        raise NoCheckpointError(f"no checkpoint in {root}")
+    mngr = _manager(run_dir)
     try:
         for step in reversed(candidates):
-            path = os.path.join(run_dir, CHECKPOINT_DIR, str(step))
-            if not _complete(path):
-                print(
-                    f"[checkpoint] skipping step {step}: incomplete (no commit marker or meta.json)",
-                    file=sys.stderr,
+            path = _path(run_dir, step)
+            if not is_complete(path):
+                missing = [
+                    n
+                    for n in ("commit_success.txt", "meta.json")
+                    if not os.path.exists(os.path.join(path, n))
+                ]
+                _say(
+                    f"skipping step {step} ({path}): incomplete, interrupted save (no {' or '.join(missing)})"
                 )
                 continue
             try:
-                tree = mngr.restore(step, args=ocp.args.StandardRestore(abstract_tree))
                 with open(os.path.join(path, "meta.json")) as f:
                     meta = json.load(f)
+                tree = mngr.restore(step, args=ocp.args.StandardRestore(abstract_tree))
             except Exception as e:  # corrupt files: fall back to the previous checkpoint
-                print(
-                    f"[checkpoint] skipping step {step}: unreadable ({type(e).__name__}: {e})",
-                    file=sys.stderr,
-                )
+                _say(f"skipping step {step} ({path}): unreadable ({type(e).__name__}: {str(e)[:300]})")
                 continue
+            bad = _mismatches(tree, meta.get("checksums"))
+            if bad:
+                _say(f"skipping step {step} ({path}): corrupt, checksum mismatch in {', '.join(bad[:3])}")
+                continue
+            if step != candidates[-1]:
+                _say(f"restored step {step}, the newest usable checkpoint")
             return step, tree, meta
     finally:
         mngr.close()
-    raise NoCheckpointError(f"no readable checkpoint among steps {candidates} in {run_dir}")
+    raise NoCheckpointError(f"no readable checkpoint among steps {candidates} in {root}")
 
 
 def abstract(tree: Any) -> Any:

@@ -1,7 +1,8 @@
 """``mjx-vcf`` command line: train, eval, rollout (and the benchmark/grid commands as they land).
 
 User errors (bad flags, unknown names, invalid values, missing run directories) print one line
-``mjx-vcf: error: ...`` and exit with status 2 — no traceback, and before any compilation.
+``mjx-vcf: error: ...`` and exit with status 2 — no traceback, and before any compilation. A run
+stopped by non-finite values (``TrainingDiverged``) prints one line and exits with status 3.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import argparse
 import json
 import os
 import sys
-from typing import Any
+from typing import Any, NoReturn
 
 from mjx_vcf.config import ConfigError, TrainConfig
 
@@ -19,7 +20,7 @@ class UserError(Exception):
     """An error the user can fix; printed as one line."""
 
 
-def _parse_set(items: list[str]) -> dict[str, Any]:
+def parse_set(items: list[str]) -> dict[str, Any]:
     out = {}
     for item in items:
         key, sep, value = item.partition("=")
@@ -50,7 +51,7 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
             overrides[field] = value
     if getattr(args, "no_progress", False):
         overrides["progress"] = False
-    overrides.update(_parse_set(args.set or []))
+    overrides.update(parse_set(args.set or []))
     return TrainConfig.for_method(args.method, **overrides).validate()
 
 
@@ -62,8 +63,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         path = os.path.join(run_dir, "config.json")
         if not os.path.exists(path):
             raise UserError(f"--resume {run_dir}: no config.json there (not a run directory)")
-        with open(path) as f:
-            config = TrainConfig.from_dict(json.load(f)).validate()
+        try:
+            with open(path) as f:
+                saved = json.load(f)
+        except (OSError, ValueError) as e:
+            raise UserError(f"--resume {run_dir}: config.json is unreadable ({e})") from None
+        config = TrainConfig.from_dict(saved).validate()
         trainer = Trainer(config, run_dir)
         summary = trainer.run(resume=True)
     else:
@@ -94,7 +99,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.backend:
         overrides["backend"] = args.backend
     config = TrainConfig.for_method("her", **overrides).validate()
-    print(f"[demo] SAC+HER on {config.env}, seeds {list(config.seeds)}, {config.total_steps:,} steps/seed -> {config.out_dir}", flush=True)
+    print(
+        f"[demo] SAC+HER on {config.env}, seeds {list(config.seeds)}, {config.total_steps:,} steps/seed -> {config.out_dir}",
+        flush=True,
+    )
     summary = Trainer(config, config.out_dir).run(resume=False)
     print(json.dumps(summary, indent=2))
     return 0
@@ -175,15 +183,25 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its usage errors (bad flag, ``--steps lots``) as one line like every other
+    user error (argparse itself prints the whole usage block first)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"mjx-vcf: error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from mjx_vcf.config import METHODS
 
-    parser = argparse.ArgumentParser(prog="mjx-vcf", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="mjx-vcf", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
     v = sub.add_parser("vlm", help="VLM tools (probe: the Table-1 style prompt study)")
     v.add_argument("tool", choices=["probe"])
-    v.add_argument("args", nargs=argparse.REMAINDER, help="arguments of the tool (see `mjx-vcf vlm probe --help`)")
+    v.add_argument(
+        "args", nargs=argparse.REMAINDER, help="arguments of the tool (see `mjx-vcf vlm probe --help`)"
+    )
     v.set_defaults(func=cmd_vlm)
 
     d = sub.add_parser("demo", help="the embedded default job: SAC+HER on FetchReach, 3 seeds, 20k steps")
@@ -246,6 +264,25 @@ def main(argv: list[str] | None = None) -> int:
     except (UserError, ConfigError) as e:
         print(f"mjx-vcf: error: {e}", file=sys.stderr)
         return 2
+    except RuntimeError as e:
+        # A diverged run (non-finite values) is no bug either: one line, status 3. Only a run that
+        # imported the trainer can raise it, so --help and config errors stay free of JAX imports.
+        train = sys.modules.get("mjx_vcf.train")
+        if train is None or not isinstance(e, train.TrainingDiverged):
+            raise
+        print(f"mjx-vcf: error: training diverged: {e}", file=sys.stderr)
+        return 3
+
+
+def _grid_commands(subparsers: Any) -> None:
+    """``mjx-vcf grid`` / ``mjx-vcf report`` (issue 7), imported lazily: grid.py imports this module."""
+    from mjx_vcf import grid, report
+
+    grid.add(subparsers)
+    report.add(subparsers)
+
+
+_EXTRA_COMMANDS.append(_grid_commands)
 
 
 if __name__ == "__main__":

@@ -78,10 +78,16 @@ class VLMSettings:
     """Failed episodes waiting for answers at most (older ones are dropped, counted)."""
     max_per_round: int = 2
     """Failed episodes per seed and round the training program hands to the host."""
+    timeout_s: float = 60.0
+    """Per-attempt request timeout of a live provider."""
+    max_retries: int = 4
+    """Retries of a live provider on 408/409/429/5xx/529, connection errors and timeouts (with backoff)."""
 
     def __post_init__(self) -> None:
         if self.per_call_cap_usd <= 0 or self.budget_usd < 0:
             raise ValueError("vlm.per_call_cap_usd must be > 0 and vlm.budget_usd >= 0")
+        if self.timeout_s <= 0 or self.max_retries < 0:
+            raise ValueError("vlm.timeout_s must be > 0 and vlm.max_retries >= 0")
         if self.concurrency < 1 or self.keyframes < 1 or self.max_pending < 1 or self.max_per_round < 1:
             raise ValueError("vlm.concurrency, vlm.keyframes and vlm.max_pending must be >= 1")
         if not 0.0 <= self.min_success <= 1.0:
@@ -114,6 +120,10 @@ class TrainConfig:
     """Replay capacity in transitions (per seed)."""
     seeds: tuple[int, ...] = (42, 123, 999)
     """Seeds trained together in one program (vmap)."""
+    devices: int | None = None
+    """Split the seed axis over devices (mjx_vcf.distributed, docs/distributed.md): None one device
+    (default), N the first N of jax.devices(), 0 all of them. Seeds that do not divide the device
+    count are padded with dummy seeds that are dropped from every output."""
     eval_every: int = 10_000
     """Env steps (per seed) between evaluations; rounded to whole episode rounds."""
     eval_episodes: int = 20
@@ -194,6 +204,10 @@ class TrainConfig:
             problems.append("seeds must not be empty")
         if len(set(self.seeds)) != len(self.seeds):
             problems.append(f"seeds must be distinct, got {self.seeds}")
+        if self.devices is not None and self.devices < 0:
+            problems.append(
+                f"devices must be None (one device), 0 (all) or a device count, got {self.devices}"
+            )
         horizon = 50
         if self.replay_capacity < horizon * self.num_envs:
             problems.append(
@@ -224,11 +238,17 @@ class TrainConfig:
             problems.append(f"localizer {self.localizer!r} unknown; valid: {', '.join(LOCALIZERS)}")
         if self.sampler.kind in ("semantic", "vlm-rb") and self.localizer == "none":
             problems.append(f"sampler {self.sampler.kind!r} needs a localizer ('geometric' or 'vlm')")
-        needs_vlm = self.localizer == "vlm" or (self.cf.enabled and self.cf.proposer == "vlm")
+        needs_vlm = self.needs_vlm
         if needs_vlm and self.vlm.provider is None:
             problems.append(
                 f"method {self.method!r} needs a VLM provider: --set vlm.provider=anthropic (with "
                 "ANTHROPIC_API_KEY), openai-compatible (with vlm.base_url), or replay (with vlm.cassette_dir)"
+            )
+        if self.vlm.provider is not None:
+            problems.extend(_vlm_problems(self.vlm, needs_vlm))
+        if self.sampler.kind == "semantic" and 2 * self.sampler.window + 1 > horizon:
+            problems.append(
+                f"sampler.window (W) {self.sampler.window} too wide: the 2W+1 boosted steps exceed the horizon {horizon}"
             )
         if self.cf.enabled and self.cf.verifier.horizon != horizon:
             problems.append(
@@ -240,6 +260,11 @@ class TrainConfig:
             raise ConfigError("; ".join(problems))
         return self
 
+    @property
+    def needs_vlm(self) -> bool:
+        """Whether the run asks the host VLM channel for anything (localiser or proposer 'vlm')."""
+        return self.localizer == "vlm" or (self.cf.enabled and self.cf.proposer == "vlm")
+
     # -- serialisation --------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -250,6 +275,27 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         return _from_dict(cls, data)
+
+
+def _vlm_problems(v: VLMSettings, needed: bool) -> list[str]:
+    """What makes ``v`` unusable: an unknown provider (the factory's list), and, when the method
+    will call it, a missing API key or cassette. Imports the factory only when a provider is set."""
+    import os
+
+    from mjx_vcf.vlm.factory import PROVIDERS
+
+    if v.provider not in PROVIDERS:
+        return [f"vlm.provider {v.provider!r} unknown; valid: {', '.join(PROVIDERS)}"]
+    if not needed:
+        return []
+    if v.provider == "anthropic" and not os.environ.get("ANTHROPIC_API_KEY", "").strip():
+        return [
+            "vlm.provider 'anthropic' needs an API key: $ANTHROPIC_API_KEY is not set (or use "
+            "vlm.provider=openai-compatible, replay or geometric)"
+        ]
+    if v.provider == "replay" and (v.cassette_dir is None or v.model is None):
+        return ["vlm.provider 'replay' needs vlm.cassette_dir and the recorded vlm.model"]
+    return []
 
 
 # ------------------------------------------------------------------------------------------------

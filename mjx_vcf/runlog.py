@@ -54,24 +54,29 @@ class RunLogger:
 
     # -- resume support -------------------------------------------------------------------------
     def truncate_after(self, env_steps: int) -> None:
-        """Drop records past ``env_steps`` (work lost after the last checkpoint is redone)."""
+        """Drop records past ``env_steps`` (work lost after the last checkpoint is redone), and any
+        line a kill left half-written. Both files are replaced atomically (a kill during the
+        rewrite leaves the old file)."""
         if os.path.exists(self.jsonl_path):
             with open(self.jsonl_path) as f:
-                rows = [json.loads(line) for line in f if line.strip()]
+                rows = [r for r in map(json_or_none, f) if r is not None]
             keep = [r for r in rows if r.get("env_steps", 0) <= env_steps]
-            with open(self.jsonl_path, "w") as f:
+            with open(self.jsonl_path + ".tmp", "w") as f:
                 for r in keep:
                     f.write(json.dumps(r) + "\n")
+            os.replace(self.jsonl_path + ".tmp", self.jsonl_path)
         if os.path.exists(self.csv_path):
             with open(self.csv_path) as f:
-                rows = list(csv.DictReader(f))
-            keep = [r for r in rows if int(float(r["env_steps"])) <= env_steps]
-            self._write_csv(keep, mode="w")
+                rows = [r for r in csv.DictReader(f) if None not in r.values() and None not in r]
+            keep = [r for r in rows if _float_or_inf(r["env_steps"]) <= env_steps]
+            self._write_csv(keep, mode="w", path=self.csv_path + ".tmp")
+            os.replace(self.csv_path + ".tmp", self.csv_path)
 
-    def _write_csv(self, rows: list[dict[str, Any]], mode: str) -> None:
+    def _write_csv(self, rows: list[dict[str, Any]], mode: str, path: str | None = None) -> None:
         fields = ["env_steps", "seed", "success_rate", "mean_return", "wall_s"]
-        new = mode == "w" or not os.path.exists(self.csv_path)
-        with open(self.csv_path, mode, newline="") as f:
+        path = path or self.csv_path
+        new = mode == "w" or not os.path.exists(path)
+        with open(path, mode, newline="") as f:
             w = csv.DictWriter(f, fieldnames=fields)
             if new:
                 w.writeheader()
@@ -112,24 +117,42 @@ class RunLogger:
     def line(
         self, env_steps: int, total_steps: int, sps: float, success: np.ndarray | None, extra: str = ""
     ) -> None:
+        """``env_steps``/``total_steps`` are per seed; ``sps`` is over all seeds (what the machine does)."""
         if not self.progress:
             return
         frac = min(1.0, env_steps / max(total_steps, 1))
         width = 24
         bar = "#" * int(frac * width) + "-" * (width - int(frac * width))
-        eta = (total_steps - env_steps) / sps if sps > 0 else float("nan")
+        per_seed_sps = sps / max(len(self.seeds), 1)
+        eta = (total_steps - env_steps) / per_seed_sps if sps > 0 else float("nan")
         succ = (
             "n/a" if success is None else f"{np.mean(success):.2f} [{' '.join(f'{v:.2f}' for v in success)}]"
         )
         msg = (
             f"[{bar}] {env_steps:>9,d}/{total_steps:,d} steps/seed | {sps:,.0f} env-steps/s (all seeds) | "
-            f"success {succ} | elapsed {_fmt_s(time.time() - self._t0)} | eta {_fmt_s(eta)}"
+            f"success {succ} | elapsed {format_seconds(time.time() - self._t0)} | eta {format_seconds(eta)}"
         )
         print(msg + (f" | {extra}" if extra else ""), file=sys.stdout, flush=True)
 
     def close(self) -> None:
         if self._tb is not None:
             self._tb.close()
+
+
+def json_or_none(line: str) -> dict[str, Any] | None:
+    """A JSONL record, or None for a blank or half-written (killed mid-write) line."""
+    try:
+        record = json.loads(line)
+    except json.JSONDecodeError:
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def _float_or_inf(value: str) -> float:
+    try:
+        return float(value)
+    except ValueError:
+        return math.inf
 
 
 def _is_numeric(value: Any) -> bool:
@@ -140,7 +163,7 @@ def _is_numeric(value: Any) -> bool:
         return False
 
 
-def _fmt_s(seconds: float) -> str:
+def format_seconds(seconds: float) -> str:
     if not math.isfinite(seconds):
         return "?"
     seconds = int(seconds)
@@ -155,7 +178,9 @@ def read_evals(run_dir: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
     path = os.path.join(run_dir, "metrics.jsonl")
     with open(path) as f:
         for line in f:
-            r = json.loads(line)
+            r = json_or_none(line)  # a run killed mid-write leaves a torn last line
+            if r is None:
+                continue
             if r.get("kind") == "eval":
                 steps.append(r["env_steps"])
                 succ.append(r["success_rate"])

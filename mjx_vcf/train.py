@@ -26,7 +26,7 @@ import numpy as np
 from flax import struct
 
 import envs
-from mjx_vcf import checkpoint, counterfactual, normalizer, sac
+from mjx_vcf import checkpoint, counterfactual, distributed, faults, normalizer, sac
 from mjx_vcf.config import ConfigError, TrainConfig
 from mjx_vcf.replay import buffer, her, sampling
 from mjx_vcf.runlog import RunLogger, plot_learning_curve
@@ -61,8 +61,13 @@ class Progress:
 class Program:
     """The compiled pieces of a run: env, networks and the jitted round/eval functions."""
 
-    def __init__(self, config: TrainConfig):
+    def __init__(self, config: TrainConfig, mesh: distributed.Mesh | None = None):
+        """``mesh``: split the seed axis over these devices (mjx_vcf.distributed; None: one device).
+        ``config.devices`` is resolved into a mesh by Trainer, not here."""
         self.config = config
+        # The seed axis: the config's seeds plus dummies padding it to a multiple of the mesh size.
+        self.layout = distributed.SeedLayout(tuple(config.seeds), mesh)
+        self.n_seeds = self.layout.size
         self.env = envs.make(
             config.env,
             backend=config.backend,
@@ -79,13 +84,23 @@ class Program:
         self.num_envs = config.num_envs
         self.updates_per_step = int(round(config.num_envs * config.utd))
         self.steps_per_round = config.num_envs * HORIZON
+        # Test-only corrupted values (MJX_VCF_FAULT, mjx_vcf.faults); empty: nothing is traced.
+        self.faults = faults.FaultPlan.from_env(stride=config.num_envs)
         # VLM work happens on host threads between chunks (mjx_vcf.vlm_channel).
-        self.host_vlm = config.localizer == "vlm" or (config.cf.enabled and config.cf.proposer == "vlm")
+        self.host_vlm = config.needs_vlm
         # Per-step physics snapshots are kept only when something forks from them.
         self.needs_snapshots = config.cf.enabled or self.host_vlm
-        self.run_rounds = jax.jit(self._run_rounds, static_argnums=(2,), donate_argnums=(0,))
-        self.evaluate = jax.jit(self._evaluate, static_argnums=(2,))
-        self.init_states = jax.jit(self._init_states)
+        if mesh is not None and self.host_vlm:
+            raise ConfigError("the host VLM channel does not run on a device mesh yet; leave devices unset")
+        # Sharding of each argument / output (no-ops without a mesh). Keys come in replicated: host
+        # arrays may only enter a multi-host program that way, and they are tiny.
+        seeds, rep = "seeds", "replicated"
+        lay = self.layout
+        self.run_rounds = lay.jit(
+            self._run_rounds, (seeds, rep), (seeds, rep, rep), static_argnums=(2,), donate_argnums=(0,)
+        )
+        self.evaluate = lay.jit(self._evaluate, (seeds, rep), rep, static_argnums=(2,))
+        self.init_states = lay.jit(self._init_states, (rep,), (seeds, rep))
 
     # -- state ----------------------------------------------------------------------------------
     def _init_seed(self, key: jax.Array) -> SeedState:
@@ -107,7 +122,7 @@ class Program:
         return states, Progress(env_steps=zero, rounds=zero, updates=zero)
 
     def seed_keys(self) -> jax.Array:
-        return jnp.stack([jax.random.PRNGKey(s) for s in self.config.seeds])
+        return jnp.stack([jax.random.PRNGKey(s) for s in self.layout.all_seeds])
 
     # -- policy inputs --------------------------------------------------------------------------
     def _inputs(self, s: SeedState, obs: jax.Array, goal: jax.Array) -> jax.Array:
@@ -134,30 +149,35 @@ class Program:
         batch = sac.Batch(
             x=self._inputs(s, tb.obs, tb.goal),
             action=tb.action,
-            reward=tb.reward,
+            reward=self.faults.inject("reward", tb.reward, env_steps),
             next_x=self._inputs(s, tb.next_obs, tb.goal),
-            weight=weight,
+            weight=self.faults.inject("loss", weight, env_steps),
         )
         new_sac, metrics, td_abs = sac.update(self.nets, s.sac, batch, k_sac, c.sac)
-        replay = sampling.update(s.replay, ep, t, td_abs, c.sampler)
-        metrics = {**metrics, "reward_mean": jnp.mean(tb.reward), "relabelled": jnp.mean(tb.relabelled)}
+        td_abs = self.faults.inject("priority", td_abs, env_steps)
+        replay = sampling.update(s.replay, ep, t, td_abs, c.sampler)  # unusable |TD|: insertion priority
+        metrics = {
+            **metrics,
+            "reward_mean": jnp.mean(batch.reward),
+            "relabelled": jnp.mean(tb.relabelled),
+            "td_rejected": sampling.rejected_td(td_abs, c.sampler).astype(jnp.float32),
+        }
         return s.replace(sac=new_sac, replay=replay), metrics
 
     def _updates(self, states: SeedState, key: jax.Array, env_steps: jax.Array) -> tuple[SeedState, dict]:
         """``updates_per_step`` sequential updates of every seed."""
-        n_seeds = len(self.config.seeds)
-        keys = jax.random.split(key, self.updates_per_step * n_seeds).reshape(
-            self.updates_per_step, n_seeds, -1
-        )
+        keys = self.layout.split(key, self.updates_per_step)  # [updates, seeds, 2]
 
         def body(st, k):
             return jax.vmap(self._update_one, in_axes=(0, 0, None))(st, k, env_steps)
 
         states, metrics = jax.lax.scan(body, states, keys)
-        return states, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+        return states, {
+            k: (jnp.sum if k == "td_rejected" else jnp.mean)(m, axis=0) for k, m in metrics.items()
+        }
 
     def _metric_zeros(self) -> dict:
-        n = len(self.config.seeds)
+        n = self.n_seeds
         names = (
             "critic_loss",
             "actor_loss",
@@ -168,6 +188,7 @@ class Program:
             "td_abs_mean",
             "reward_mean",
             "relabelled",
+            "td_rejected",
         )
         return {k: jnp.zeros((n,), jnp.float32) for k in names}
 
@@ -175,7 +196,7 @@ class Program:
     def _round(self, carry: tuple[SeedState, Progress], _: Any) -> tuple[tuple[SeedState, Progress], dict]:
         c = self.config
         states, progress = carry
-        n_envs, n_seeds = self.num_envs, len(c.seeds)
+        n_envs, n_seeds = self.num_envs, self.n_seeds
 
         def split(s: SeedState):
             k = jax.random.split(s.rng, 4)
@@ -191,7 +212,7 @@ class Program:
             states, env_states, env_steps, updates = carry
             keys_t, upd_key = inputs
             random_phase = env_steps < c.warmup_steps
-            obs = env_states.obs
+            obs = self.faults.inject("obs", env_states.obs, env_steps + n_envs)
             actions = jax.vmap(
                 lambda s, o, k: jax.vmap(self._act, in_axes=(None, 0, 0, None))(
                     s, o, jax.random.split(k, n_envs), random_phase
@@ -209,11 +230,13 @@ class Program:
             updates = updates + jnp.where(learn, self.updates_per_step, 0)
             snap = jax.vmap(jax.vmap(self.env.snapshot))(env_states) if self.needs_snapshots else None
             record = (obs["observation"], obs["achieved_goal"], actions, snap)
-            return (states, next_env, env_steps, updates), (record, metrics, learn)
+            return (states, next_env, env_steps, updates), (record, metrics, learn, _nonfinite(obs, metrics))
 
-        (states, final_env, env_steps, updates), (records, metrics, learned) = jax.lax.scan(
+        (states, final_env, env_steps, updates), (records, metrics, learned, bad) = jax.lax.scan(
             step, (states, env_states, progress.env_steps, progress.updates), (step_keys, upd_keys)
         )
+        health = _first_nonfinite(bad, final_env.obs, progress.env_steps, n_envs)
+        health["td_rejected"] = jnp.sum(metrics.pop("td_rejected"), axis=0)
         obs_t, ag_t, act_t, snap_t = records  # [T, S, N, ...]
 
         def episode_major(x):  # [T, S, N, ...] -> [S, N, T, ...]
@@ -245,6 +268,7 @@ class Program:
         round_metrics["train_success"] = jnp.mean(final_env.info["is_success"], axis=1)
         round_metrics["learning"] = jnp.broadcast_to(jnp.any(learned), (n_seeds,)).astype(jnp.float32)
         round_metrics.update(post)
+        round_metrics["health"] = health  # popped by the host loop: checked, never averaged
         progress = Progress(env_steps=env_steps, rounds=progress.rounds + 1, updates=updates)
         return (states, progress), round_metrics
 
@@ -292,7 +316,7 @@ class Program:
 
     def _run_rounds(self, states: SeedState, progress: Progress, n_rounds: int):
         (states, progress), metrics = jax.lax.scan(self._round, (states, progress), None, length=n_rounds)
-        return states, progress, metrics  # metrics [n_rounds, S]
+        return states, progress, self.layout.real(metrics, axis=1)  # metrics [n_rounds, S] (real seeds)
 
     # -- evaluation -----------------------------------------------------------------------------
     def _evaluate(self, states: SeedState, keys: jax.Array, n_episodes: int) -> tuple[jax.Array, jax.Array]:
@@ -310,14 +334,66 @@ class Program:
             es, rewards = jax.lax.scan(body, env_states, None, length=HORIZON)
             return jnp.mean(es.info["is_success"]), jnp.mean(jnp.sum(rewards, axis=0))
 
-        return jax.vmap(one_seed)(states, keys)
+        return self.layout.real(jax.vmap(one_seed)(states, keys))
 
     def eval_keys(self, eval_index: int) -> jax.Array:
         # Evaluation episodes depend only on (seed, evaluation index): a resumed run and an
         # uninterrupted run evaluate on the same episodes.
         return jnp.stack(
-            [jax.random.fold_in(jax.random.PRNGKey(s + 1_000_003), eval_index) for s in self.config.seeds]
+            [jax.random.fold_in(jax.random.PRNGKey(s + 1_000_003), eval_index) for s in self.layout.all_seeds]
         )
+
+
+HEALTH_SOURCES = ("observation", "reward", "critic_loss", "actor_loss", "alpha_loss")
+"""Where non-finite values are looked for at every vector step, upstream first (a NaN observation
+becomes a NaN reward and loss later, so the earliest step and the first source name the cause)."""
+
+
+def _rows_bad(x: jax.Array) -> jax.Array:
+    """``[S]``: whether each seed's part of ``x`` (seed axis first) holds a NaN or inf."""
+    return ~jnp.all(jnp.isfinite(x.reshape(x.shape[0], -1)), axis=-1)
+
+
+def _nonfinite(obs: dict, metrics: dict) -> dict[str, jax.Array]:
+    """Per seed ``[S]`` bool: which sources are non-finite at this vector step."""
+    bad = {"observation": _rows_bad(obs["observation"]) | _rows_bad(obs["achieved_goal"])}
+    bad["observation"] = bad["observation"] | _rows_bad(obs["desired_goal"])
+    bad["reward"] = ~jnp.isfinite(metrics["reward_mean"])
+    for name in HEALTH_SOURCES[2:]:
+        bad[name] = ~jnp.isfinite(metrics[name])
+    return bad
+
+
+def _first_nonfinite(bad: dict, final_obs: dict, start: jax.Array, n_envs: int) -> dict[str, jax.Array]:
+    """``bad [T, S]`` -> per seed the env step (counted after the vector step) at which each source
+    was first non-finite in the round, -1 if never; the round's final observations count as its
+    last step."""
+    ends = start + n_envs * (jnp.arange(HORIZON, dtype=jnp.int32) + 1)
+    final = _rows_bad(final_obs["observation"]) | _rows_bad(final_obs["achieved_goal"])
+    bad = {**bad, "observation": bad["observation"].at[-1].set(bad["observation"][-1] | final)}
+    return {k: jnp.where(jnp.any(b, axis=0), ends[jnp.argmax(b, axis=0)], -1) for k, b in bad.items()}
+
+
+def _check_health(health: dict[str, np.ndarray], seeds: tuple[int, ...], kept: str) -> None:
+    """Raise TrainingDiverged naming the earliest non-finite source of a chunk (``health``:
+    ``[rounds, S]`` first-step arrays from the training program)."""
+    found = []
+    for order, source in enumerate(HEALTH_SOURCES):
+        first = np.asarray(health[source])
+        if np.any(first >= 0):
+            step = int(first[first >= 0].min())
+            hit = [seeds[i] for i in np.nonzero(np.any(first == step, axis=0))[0]]
+            found.append((step, order, source, hit))
+    if not found:
+        return
+    found.sort()
+    step, _, source, hit = found[0]
+    also = [f"{s} (step {t})" for t, _, s, _ in found[1:]]
+    raise TrainingDiverged(
+        f"non-finite {source} at env step {step} (seed{'s' if len(hit) > 1 else ''} "
+        f"{', '.join(map(str, hit))}){'; also non-finite: ' + ', '.join(also) if also else ''}; "
+        f"training stopped before saving, {kept}"
+    )
 
 
 def _check_finite(metrics: dict[str, np.ndarray], env_steps: int) -> None:
@@ -330,18 +406,43 @@ def _check_finite(metrics: dict[str, np.ndarray], env_steps: int) -> None:
             )
 
 
+def _last_logged_success(run_dir: str) -> list[float] | None:
+    """The newest evaluation in the run's log (a resume that found the run already finished
+    evaluates nothing itself)."""
+    from mjx_vcf.runlog import read_evals
+
+    try:
+        steps, success, _ = read_evals(run_dir)
+    except OSError:
+        return None
+    return [float(v) for v in success[-1]] if len(steps) else None
+
+
 class Trainer:
     """Host loop: chunks of rounds, evaluation, logging, checkpoints, resume."""
 
-    def __init__(self, config: TrainConfig, run_dir: str | None = None):
+    def __init__(self, config: TrainConfig, run_dir: str | None = None, mesh: distributed.Mesh | None = None):
+        """``mesh`` overrides ``config.devices`` (see mjx_vcf.distributed and docs/distributed.md)."""
         self.config = config.validate()
         self.run_dir = run_dir or config.out_dir
-        self.program = Program(self.config)
+        if jax.process_count() > 1:  # every process would write the same run directory
+            raise ConfigError(
+                "Trainer runs on one host; on several, drive Program directly (docs/distributed.md)"
+            )
+        self.program = Program(
+            self.config, mesh if mesh is not None else distributed.make_mesh(config.devices)
+        )
         p = self.program
         self.rounds_per_eval = max(1, round(config.eval_every / p.steps_per_round))
         self.total_rounds = max(1, math.ceil(config.total_steps / p.steps_per_round))
         evals_per_ckpt = max(1, round(config.checkpoint_every / (self.rounds_per_eval * p.steps_per_round)))
         self.rounds_per_ckpt = evals_per_ckpt * self.rounds_per_eval
+
+    def _kept(self) -> str:
+        """Which checkpoint a stopped run leaves to resume from (for error messages)."""
+        if self._last_saved is None:
+            return "no checkpoint had been written yet"
+        return f"the last good checkpoint (env step {self._last_saved:,}) is kept"
 
     def _save(self, states: SeedState, progress: Progress, eval_index: int, wall: float) -> None:
         meta = {
@@ -354,10 +455,11 @@ class Trainer:
         checkpoint.save(
             self.run_dir,
             int(progress.rounds),
-            {"states": states, "progress": progress},
+            {"states": self.program.layout.real_states(states), "progress": progress},
             meta,
             self.config.keep_checkpoints,
         )
+        self._last_saved = int(progress.env_steps)
 
     def run(self, resume: bool = False) -> dict[str, Any]:
         c, p = self.config, self.program
@@ -365,11 +467,20 @@ class Trainer:
         log = RunLogger(self.run_dir, c.seeds, tensorboard=c.tensorboard, progress=c.progress)
         states, progress = p.init_states(p.seed_keys())
         eval_index, wall_before = 0, 0.0
+        self._last_saved: int | None = None
+        restored = None
         if resume and checkpoint.steps(self.run_dir):
-            step, tree, meta = checkpoint.restore_latest(
-                self.run_dir, checkpoint.abstract({"states": states, "progress": progress})
-            )
-            states, progress = tree["states"], tree["progress"]
+            try:
+                restored = checkpoint.restore_latest(
+                    self.run_dir,
+                    checkpoint.abstract({"states": p.layout.real_states(states), "progress": progress}),
+                )
+            except checkpoint.NoCheckpointError as e:  # killed before its first checkpoint completed
+                print(f"[train] {e}: starting {self.run_dir} from the beginning", file=sys.stderr, flush=True)
+        if restored is not None:
+            step, tree, meta = restored
+            self._last_saved = int(meta["env_steps"])
+            states, progress = p.layout.with_real_states(states, tree["states"]), tree["progress"]
             eval_index, wall_before = meta["eval_index"], meta["wall_s"]
             log.truncate_after(int(progress.env_steps))
             log.write("event", int(progress.env_steps), event="resume", checkpoint_round=step)
@@ -378,8 +489,13 @@ class Trainer:
                 flush=True,
             )
         else:
-            with open(os.path.join(self.run_dir, "config.json"), "w") as f:
+            if resume:  # nothing to resume from: drop what the interrupted attempt logged
+                log.truncate_after(-1)
+            with open(os.path.join(self.run_dir, "config.json.tmp"), "w") as f:
                 f.write(c.to_json())
+            os.replace(
+                os.path.join(self.run_dir, "config.json.tmp"), os.path.join(self.run_dir, "config.json")
+            )
             log.write(
                 "event",
                 0,
@@ -387,6 +503,7 @@ class Trainer:
                 seeds=list(c.seeds),
                 backend=p.env.config.backend,
                 device=str(jax.devices()[0]),
+                devices=p.layout.n_devices,
                 env=c.env,
                 method=c.method,
             )
@@ -410,12 +527,16 @@ class Trainer:
                 t0 = time.time()
                 states, progress, metrics = p.run_rounds(states, progress, n)
                 vlm_out = metrics.pop("vlm_out", None)
+                health = jax.device_get(metrics.pop("health"))
+                _check_health(health, c.seeds, self._kept())
                 metrics = jax.device_get(metrics)
                 dt = time.time() - t0
                 vlm_metrics: dict[str, float] = {}
                 if channel is not None:
                     channel.collect(vlm_out)
-                    states, vlm_metrics = channel.apply(states, jax.random.fold_in(jax.random.PRNGKey(c.seeds[0]), int(progress.rounds)))
+                    states, vlm_metrics = channel.apply(
+                        states, jax.random.fold_in(jax.random.PRNGKey(c.seeds[0]), int(progress.rounds))
+                    )
                     vlm_metrics.update(channel.as_dict())
                 env_steps = int(progress.env_steps)
                 if done == 0 or (n != self.rounds_per_eval and compile_s == 0.0):
@@ -432,6 +553,7 @@ class Trainer:
                     chunk_seconds=dt,
                     sps=n * p.steps_per_round * len(c.seeds) / dt,
                     updates=int(progress.updates),
+                    td_rejected=np.sum(health["td_rejected"], axis=0),
                 )
                 log.eval(env_steps, success, returns, wall)
                 eval_index += 1
@@ -458,11 +580,14 @@ class Trainer:
             "method": c.method,
             "env_steps_per_seed": int(progress.env_steps),
             "seeds": list(c.seeds),
-            "final_success": [float(v) for v in last_success] if last_success is not None else None,
+            "final_success": [float(v) for v in last_success]
+            if last_success is not None
+            else _last_logged_success(self.run_dir),
             "wall_s": wall,
             "first_chunk_s_incl_compile": compile_s,
             "backend": p.env.config.backend,
             "device": str(jax.devices()[0]),
+            "devices": p.layout.n_devices,
             "learning_curve": plot,
         }
         with open(os.path.join(self.run_dir, "summary.json"), "w") as f:

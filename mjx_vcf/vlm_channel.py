@@ -22,6 +22,7 @@ provider answered; unusable answers fall back to plain HER and are counted.
 from __future__ import annotations
 
 import functools
+import os
 from collections import OrderedDict
 from collections.abc import Iterator, Mapping
 from typing import Any
@@ -155,6 +156,18 @@ class _LazyStates(Mapping):
         return self._n
 
 
+CASSETTE_FILE = "cassette.jsonl"
+
+
+def _cassette_path(path: str | None) -> str | None:
+    """``vlm.cassette_dir`` / ``vlm.record_dir`` name a folder; the cassette is one file in it
+    (a path ending in .jsonl is taken as the file itself)."""
+    if path is None or path.endswith(".jsonl"):
+        return path
+    os.makedirs(path, exist_ok=True)
+    return os.path.join(path, CASSETTE_FILE)
+
+
 class HostVLMChannel:
     """Gate -> worker pool -> device queue, between training chunks."""
 
@@ -169,16 +182,19 @@ class HostVLMChannel:
         self.metrics = VLMMetrics()
         self.guard = CostGuard(per_call_cap_usd=v.per_call_cap_usd, run_budget_usd=v.budget_usd)
         self.gate = CallGate(GateConfig(success_threshold=v.min_success), self.guard)
+        from mjx_vcf.vlm.anthropic_backend import AnthropicConfig
+
         provider = make_provider(
             v.provider,
             v.model,
             metrics=self.metrics,
             cache_dir=v.cache_dir,
-            cassette=v.cassette_dir or v.record_dir,
+            cassette=_cassette_path(v.cassette_dir or v.record_dir),
             record=v.record_dir is not None,
             env_for={self.env.name: self.env},
             guard=self.guard,
             base_url=v.base_url,
+            anthropic=AnthropicConfig(timeout_s=v.timeout_s, max_retries=v.max_retries),
         )
         variant = None
         if c.cf.proposer == "vlm":
@@ -310,10 +326,10 @@ class HostVLMChannel:
             "corrective_goal": np.zeros((q, 3), np.float32),
             "goal_valid": np.zeros(q, bool),
         }
-        episodes = [template] * q
+        episodes = [template] * q  # padding rows share one zero episode
         snaps = [jax.tree.map(lambda x: x[0], template["snapshots"])] * q
         for j, (res, ep) in enumerate(rows):
-            episodes = episodes[:j] + [ep] + episodes[j + 1 :]
+            episodes[j] = ep
             step = int(res.failure_step) if res.failure_step is not None else 0
             step = int(np.clip(step, 0, h - 1))
             if res.localisation is not None and res.localisation.ok:

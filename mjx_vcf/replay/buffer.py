@@ -154,7 +154,7 @@ def set_localisation(
     """
     e = state.capacity_episodes
     safe = jnp.clip(slots, 0, e - 1)
-    current = (slots >= 0) & (state.episode_id[safe] == episode_ids)
+    current = (slots >= 0) & (episode_ids >= 0) & (state.episode_id[safe] == episode_ids)
     applied = valid & current
     stale = valid & ~current
     target = jnp.where(applied, safe, e)

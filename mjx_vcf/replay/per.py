@@ -26,8 +26,12 @@ Choices (the trainer and README rely on these):
   corrected distribution and v_min comes from a min channel. N and the normalising total cancel,
   so weights are in (0, 1] and do not depend on the batch. 'under' and VLM-RB use v = p (the
   standard PER weight, ignoring the boost / the mixture); Semantic 'full' uses v = p*w.
-* Priorities are updated only with finite td_abs; a NaN would poison the tree (as it would the
-  critic), so the trainer should stop on a non-finite loss rather than the sampler hide it.
+* **Unusable |TD|**: a row of ``update`` whose td_abs is NaN, +-inf or negative (or whose
+  priority would overflow float32; :func:`usable_td`) gets the running maximum base priority, as
+  a transition never trained on, so the tree never stores a NaN, infinite or negative value and
+  the transition stays sampleable. (Keeping its old priority instead would need a read of the
+  tree inside the step, which makes XLA copy the whole tree: see ``sum_tree``.) The trainer
+  counts such rows (``td_rejected``) and stops separately on a non-finite loss.
 """
 
 from __future__ import annotations
@@ -115,6 +119,12 @@ def base_priority(td_abs: jax.Array, config: SamplerConfig) -> jax.Array:
     return (jnp.abs(td_abs) + config.eps) ** config.alpha
 
 
+def usable_td(td_abs: jax.Array, config: SamplerConfig) -> jax.Array:
+    """True where ``td_abs`` can become a priority: finite, >= 0, and a finite base priority."""
+    td_abs = td_abs.astype(jnp.float32)
+    return jnp.isfinite(td_abs) & (td_abs >= 0) & jnp.isfinite(base_priority(td_abs, config))
+
+
 def semantic_weight(t: jax.Array, t_fail: jax.Array, config: SamplerConfig) -> jax.Array:
     """w_sem: w_max where |t - t_fail| <= W (only steps inside the episode exist, so the window is
     clipped to [0, T-1]), 1 elsewhere and for episodes without a localisation (t_fail < 0)."""
@@ -196,7 +206,8 @@ def update(
     """Base priorities of the sampled transitions from their |TD| (duplicates: their max).
 
     Rows whose slot holds no episode (e.g. a batch drawn from a still-empty buffer) or with
-    ``valid`` False are ignored, so a gated-off step can call this unconditionally.
+    ``valid`` False are ignored, so a gated-off step can call this unconditionally. Rows with an
+    unusable ``td_abs`` (NaN, inf, negative: :func:`usable_td`) get the running max priority.
     """
     chex.assert_rank(ep, 1)
     chex.assert_equal_shape([ep, t, td_abs])
@@ -206,6 +217,7 @@ def update(
         chex.assert_equal_shape([ep, valid])
         ok = ok & valid.astype(bool)
     p = base_priority(td_abs.astype(jnp.float32), config)
+    p = jnp.where(usable_td(td_abs, config), p, state.priority.max_priority)
     state = _write(state, ep * state.horizon + t, ok, p, config)
     ps = state.priority
     new_max = jnp.max(jnp.where(ok, p, 0.0), initial=0.0)

@@ -180,6 +180,16 @@ def update(
     """New priorities from the critic's |TD error| of the sampled transitions (``td_abs [B]``,
     already reduced over the twin critics by the trainer, ``SACConfig.td_reduce``).
 
-    ``valid [B]`` (optional) masks rows out; rows of empty slots are always ignored.
+    ``valid [B]`` (optional) masks rows out; rows of empty slots are always ignored. Rows with an
+    unusable ``td_abs`` (NaN, inf, negative; counted by :func:`rejected_td`) get the insertion
+    priority (``per.update``), so no NaN or negative value ever reaches the tree.
     """
     return per.update(state, ep, t, td_abs, config, valid) if config.prioritized else state
+
+
+def rejected_td(td_abs: jax.Array, config: SamplerConfig) -> jax.Array:
+    """How many rows of ``td_abs`` :func:`update` finds unusable (NaN, inf or negative |TD|;
+    ``per.usable_td``): an int32 count, always 0 for 'uniform' (which keeps no priorities)."""
+    if not config.prioritized:
+        return jnp.int32(0)
+    return jnp.sum(~per.usable_td(td_abs, config), dtype=jnp.int32)

@@ -1,0 +1,1 @@
+"""Reliability suite: kills, corrupted checkpoints, non-finite values, VLM faults, bad input."""

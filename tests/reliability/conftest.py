@@ -1,0 +1,30 @@
+"""Fixtures and the tiny run configuration of the reliability suite (helpers: harness.py)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from mjx_vcf.config import TrainConfig
+from tests.reliability.harness import FAST_COMPILE, Launch, write_run_config
+from tests.test_train import tiny_config
+
+
+def rel_config(run_dir: str | Path, **overrides) -> TrainConfig:
+    """The trainer tests' tiny CPU run (FetchReach, mujoco, 2 envs, 2 seeds, 32x32 nets), with one
+    evaluation per episode round (100 env steps) and a checkpoint every two."""
+    base = {"total_steps": 800, "eval_every": 100, "checkpoint_every": 200}
+    return tiny_config(str(run_dir), **{**base, **overrides})
+
+
+@pytest.fixture(scope="session")
+def reference_run(tmp_path_factory) -> tuple[Path, dict]:
+    """The uninterrupted tiny run every interrupted one is compared with: the real CLI in a child
+    process, compiled like the interrupted launches (harness.FAST_COMPILE)."""
+    run_dir = tmp_path_factory.mktemp("reference") / "run"
+    write_run_config(run_dir, rel_config(run_dir))
+    launch = Launch(run_dir, "ref", **FAST_COMPILE)
+    assert launch.wait() == 0, launch.stderr
+    return run_dir, json.loads((run_dir / "summary.json").read_text())

@@ -1,0 +1,438 @@
+"""The experiment grid and its report (issue 7) on CPU: a tiny FetchReach grid runs, a second
+invocation skips finished cells, an interrupted cell resumes from its checkpoint and reproduces the
+uninterrupted run, a changed config is refused, the report rebuilds everything from stored numbers
+alone, statistics match a hand computation, VLM cells without a provider are reported as not run,
+and Table 1 is built from probe outputs with Fisher's exact test."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+
+import numpy as np
+import pytest
+import yaml
+
+from mjx_vcf import grid as grid_mod
+from mjx_vcf import report as report_mod
+from mjx_vcf.cli import main
+from mjx_vcf.config import ConfigError
+
+# The trainer settings of tests/test_train.py's tiny run: the same compiled programs (shared through
+# the persistent compilation cache in conftest.py), so this file adds little compile time.
+TINY = {
+    "name": "tiny",
+    "note": "test grid",
+    "reference": os.path.join(
+        os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments", "paper_reference.yaml"
+    ),
+    "envs": ["FetchReach"],
+    "methods": ["her", "per", "verified-cf"],
+    "seeds": [42, 123],
+    "total_steps": 400,
+    "backend": "mujoco",
+    "num_envs": 2,
+    "overrides": {
+        "warmup_steps": 100,
+        "eval_every": 200,
+        "eval_episodes": 4,
+        "checkpoint_every": 200,
+        "replay_capacity": 2000,
+        "tensorboard": False,
+        "progress": False,
+        "sac": {"hidden": [32, 32], "batch_size": 32},
+    },
+}
+
+T_975 = {1: 12.706204736174707, 2: 4.302652729911275}
+"""Student t 97.5% quantiles (tables), for the hand computations."""
+
+
+def _write_spec(path, **changes) -> str:
+    spec = {**TINY, **changes}
+    with open(path, "w") as f:
+        yaml.safe_dump(spec, f)
+    return str(path)
+
+
+def _read(path: str) -> str:
+    with open(path) as f:
+        return f.read()
+
+
+def _eval_rows(run_dir: str) -> list[tuple]:
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        rows = [json.loads(line) for line in f]
+    return [
+        (r["env_steps"], tuple(r["success_rate"]), tuple(r["mean_return"]))
+        for r in rows
+        if r["kind"] == "eval"
+    ]
+
+
+def _cells_csv(out: str) -> dict[str, dict[str, str]]:
+    import csv
+
+    with open(os.path.join(out, "cells.csv")) as f:
+        return {f"{r['env']}/{r['label']}": r for r in csv.DictReader(f)}
+
+
+@pytest.fixture(scope="module")
+def tiny_grid(tmp_path_factory):
+    root = tmp_path_factory.mktemp("grid")
+    spec = _write_spec(root / "tiny.yaml")
+    out = str(root / "out")
+    assert main(["grid", spec, "--out", out, "--quiet"]) == 0
+    return spec, out
+
+
+# -- the run -----------------------------------------------------------------------------------------
+
+
+def test_grid_runs_every_cell_and_reports(tiny_grid):
+    spec, out = tiny_grid
+    for method in ("her", "per"):
+        run_dir = os.path.join(out, "cells", "FetchReach", method)
+        for name in ("config.json", "metrics.jsonl", "summary.json", "grid_runs.json", "learning_curve.png"):
+            assert os.path.exists(os.path.join(run_dir, name)), (method, name)
+        assert [r[0] for r in _eval_rows(run_dir)] == [0, 200, 400]
+    assert not os.path.exists(os.path.join(out, "cells", "FetchReach", "verified-cf"))
+    for name in ("grid.json", "cells.csv", "summary.json", "RESULTS.md", "fig1.png", "fig1.pdf"):
+        assert os.path.exists(os.path.join(out, name)), name
+    assert os.path.exists(os.path.join(out, "learning_curves.pdf"))
+    rows = _cells_csv(out)
+    assert rows["FetchReach/her"]["status"] == "done" and rows["FetchReach/per"]["status"] == "done"
+    vcf = rows["FetchReach/verified-cf"]
+    assert vcf["status"] == "not-run-needs-VLM" and vcf["mean"] == ""
+    assert vcf["status_text"].startswith("not run: needs a VLM provider")
+    md = _read(os.path.join(out, "RESULTS.md"))
+    assert "`FetchReach` / `verified-cf`: not run: needs a VLM provider" in md
+    assert "> **test grid**" in md and "No probe data" in md
+    # The paper's FetchSlide numbers have no cell in a FetchReach grid: said so, not invented.
+    assert "not in this grid" in md
+    summary = json.loads(_read(os.path.join(out, "summary.json")))
+    assert {c["status"] for c in summary["cells"]} == {"done", "not-run-needs-VLM"}
+
+
+def test_final_statistics_match_a_hand_computation(tiny_grid):
+    _, out = tiny_grid
+    run_dir = os.path.join(out, "cells", "FetchReach", "her")
+    last = _eval_rows(run_dir)[-1][1]  # each seed's last evaluation
+    mean = sum(last) / 2
+    sd = math.sqrt(sum((v - mean) ** 2 for v in last) / (2 - 1))
+    se = sd / math.sqrt(2)
+    row = _cells_csv(out)["FetchReach/her"]
+    assert float(row["mean"]) == pytest.approx(mean)
+    assert float(row["se"]) == pytest.approx(se)
+    assert float(row["ci95_low"]) == pytest.approx(mean - T_975[1] * se)
+    assert float(row["ci95_high"]) == pytest.approx(mean + T_975[1] * se)
+    assert [float(row["success_seed_42"]), float(row["success_seed_123"])] == pytest.approx(list(last))
+    assert row["eval_episodes_per_seed"] == "4" and row["final_env_steps"] == "400"
+    assert row["backend"] == "mujoco" and row["device"].startswith("cpu")
+
+
+def test_seed_stats_by_hand():
+    s = report_mod.seed_stats([0.2, 0.5, 0.8])
+    se = 0.3 / math.sqrt(3)
+    assert (s.n, s.dof) == (3, 2)
+    assert s.mean == pytest.approx(0.5) and s.sd == pytest.approx(0.3) and s.se == pytest.approx(se)
+    assert (s.ci_low, s.ci_high) == pytest.approx((0.5 - T_975[2] * se, 0.5 + T_975[2] * se))
+    one = report_mod.seed_stats([0.4])
+    assert one.mean == 0.4 and math.isnan(one.se) and one.fmt() == "0.40 (n=1)" and one.fmt_ci() == "n/a"
+    # Average of independent cell means: SE = sqrt(sum SE^2) / k, CI at sum(n - 1) d.f.
+    avg = report_mod.average_stats([s, report_mod.seed_stats([0.1, 0.2, 0.3])])
+    assert avg.mean == pytest.approx(0.35) and avg.dof == 4
+    assert avg.se == pytest.approx(math.sqrt(se**2 + (0.1 / math.sqrt(3)) ** 2) / 2)
+
+
+def test_second_invocation_skips_finished_cells(tiny_grid, monkeypatch, capsys):
+    spec, out = tiny_grid
+    before = os.path.getmtime(os.path.join(out, "cells", "FetchReach", "her", "summary.json"))
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("a finished cell was trained again")
+
+    monkeypatch.setattr("mjx_vcf.train.Trainer.__init__", no_training)
+    assert main(["grid", spec, "--out", out, "--quiet", "--no-report"]) == 0
+    text = capsys.readouterr().out
+    assert "0 to train, 2 done" in text and text.count("-> skipped") == 3
+    assert os.path.getmtime(os.path.join(out, "cells", "FetchReach", "her", "summary.json")) == before
+
+
+def test_interrupted_cell_resumes_from_its_checkpoint(tiny_grid, tmp_path, capsys):
+    spec, out = tiny_grid
+    copy = str(tmp_path / "out")
+    shutil.copytree(out, copy)
+    run_dir = os.path.join(copy, "cells", "FetchReach", "her")
+    full = _eval_rows(run_dir)
+    # Cut off before its summary was written: config.json and the checkpoints are there. (That the
+    # trainer's resume reproduces an uninterrupted run exactly is tests/test_train.py's business;
+    # here: the grid sees a partial cell and resumes it instead of starting over.)
+    os.remove(os.path.join(run_dir, "summary.json"))
+    assert main(["grid", spec, "--out", copy, "--dry-run"]) == 0
+    listing = capsys.readouterr().out
+    assert "partial" in listing and "done" in listing and "not-run-needs-VLM" in listing
+    assert main(["grid", spec, "--out", copy, "--quiet", "--no-report", "--only", "method=her"]) == 0
+    assert "1 to train" in capsys.readouterr().out
+    runs = json.loads(_read(os.path.join(run_dir, "grid_runs.json")))
+    assert [r["action"] for r in runs] == ["fresh", "resume"] and runs[-1]["outcome"] == "done"
+    assert os.path.exists(os.path.join(run_dir, "summary.json"))
+    assert _eval_rows(run_dir) == full  # nothing redone, nothing duplicated
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        assert sum('"event": "resume"' in line for line in f) == 1
+
+
+def test_changed_config_is_refused_and_new_cells_are_pending(tiny_grid, tmp_path, capsys):
+    spec, out = tiny_grid
+    assert main(["grid", spec, "--out", out, "--set", "sac.batch_size=64", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "different config" in err and "sac.batch_size: 32 -> 64" in err
+    grown = _write_spec(tmp_path / "grown.yaml", methods=["her", "per", "uniform", "verified-cf"])
+    assert main(["grid", grown, "--out", out, "--dry-run"]) == 0
+    lines = {line.split()[2]: line for line in capsys.readouterr().out.splitlines()[1:-1]}
+    assert "done" in lines["her"] and "pending" in lines["uniform"]
+
+
+def test_report_rebuilds_everything_from_stored_numbers(tiny_grid, tmp_path, monkeypatch):
+    _, out = tiny_grid
+    copy = str(tmp_path / "out")
+    shutil.copytree(out, copy)
+    md_before = _read(os.path.join(copy, "RESULTS.md"))
+    csv_before = _read(os.path.join(copy, "cells.csv"))
+    for name in ("RESULTS.md", "cells.csv", "summary.json", "fig1.png", "fig1.pdf", "learning_curves.png"):
+        os.remove(os.path.join(copy, name))
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the report must not build a training program")
+
+    monkeypatch.setattr("mjx_vcf.train.Program.__init__", refuse)
+    assert main(["report", copy]) == 0
+    for name in ("RESULTS.md", "cells.csv", "summary.json", "fig1.png", "fig1.pdf", "learning_curves.png"):
+        assert os.path.exists(os.path.join(copy, name)), name
+    assert _read(os.path.join(copy, "RESULTS.md")) == md_before.replace(out, copy)
+    assert _read(os.path.join(copy, "cells.csv")) == csv_before
+
+
+# -- planning: VLM cells, specs, shards -----------------------------------------------------------------
+
+
+def _plan(**changes):
+    # Four envs per seed: the counterfactual channel forks up to 4 of them per round.
+    spec = grid_mod.spec_from_dict(
+        {**TINY, "num_envs": 4, "methods": ["her", "verified-cf", "vlm-cf"], **changes}
+    )
+    return {c.method: c for c in grid_mod.plan(spec)}
+
+
+def test_vlm_cells_need_a_usable_provider(monkeypatch):
+    monkeypatch.delenv("ANTHROPIC_API_KEY", raising=False)
+    cells = _plan()
+    assert cells["her"].runnable and not cells["her"].needs_vlm
+    assert cells["verified-cf"].reason.startswith(grid_mod.NOT_RUN_VLM) and cells["vlm-cf"].needs_vlm
+    cells = _plan(vlm={"provider": "anthropic"})
+    assert "ANTHROPIC_API_KEY is not set" in cells["verified-cf"].reason
+    monkeypatch.setenv("ANTHROPIC_API_KEY", "sk-test-not-used")
+    cells = _plan(vlm={"provider": "anthropic", "model": "claude-opus-4-7"})
+    assert cells["verified-cf"].runnable and cells["verified-cf"].label == "verified-cf [provider=anthropic]"
+    assert not cells["verified-cf"].stand_in and cells["verified-cf"].dir.endswith("verified-cf@anthropic")
+    # The provider is applied to VLM cells only: a baseline's config (and hash) does not change.
+    assert cells["her"].config_hash == _plan()["her"].config_hash
+    assert "vlm.base_url" in _plan(vlm={"provider": "openai-compatible"})["vlm-cf"].reason
+
+
+def test_stand_in_providers_are_labelled_never_as_a_vlm():
+    cells = _plan(method_overrides={"vlm-cf": {"vlm.provider": "geometric"}})
+    assert cells["vlm-cf"].runnable and cells["vlm-cf"].stand_in
+    assert cells["vlm-cf"].label == "vlm-cf [provider=geometric]"
+    assert not cells["verified-cf"].runnable  # the override was for vlm-cf alone
+
+
+def test_grid_spec_errors_are_clear(tmp_path, capsys):
+    with pytest.raises(ConfigError, match="unknown grid key"):
+        grid_mod.spec_from_dict({**TINY, "metods": ["her"]})
+    with pytest.raises(ConfigError, match="unknown nope"):
+        grid_mod.spec_from_dict({**TINY, "methods": ["nope"]})
+    with pytest.raises(ConfigError, match="not in this grid's methods"):
+        grid_mod.spec_from_dict({**TINY, "horizons": {"uniform": "1M"}})
+    with pytest.raises(ConfigError, match="grid's own keys"):
+        grid_mod.spec_from_dict({**TINY, "overrides": {"total_steps": 5}})
+    with pytest.raises(ConfigError, match="sac.gama"):
+        grid_mod.plan(grid_mod.spec_from_dict({**TINY, "overrides": {"sac.gama": 0.9}}))
+    spec = grid_mod.spec_from_dict(
+        {
+            **TINY,
+            "methods": ["her", "per"],
+            "horizons": {"her": "250k", "per": {"default": "3M", "FetchReach": 1_000}},
+        }
+    )
+    assert (spec.horizon("her", "FetchReach"), spec.horizon("per", "FetchReach")) == (250_000, 1_000)
+    assert [grid_mod.format_steps(s) for s in (250_000, 3_000_000, 1_600, 400)] == [
+        "250k",
+        "3M",
+        "1.6k",
+        "400",
+    ]
+    assert main(["grid", str(tmp_path / "missing.yaml")]) == 2
+    assert main(["grid", _write_spec(tmp_path / "s.yaml"), "--only", "method=nope", "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert "no such grid spec" in err and "--only method=nope: not in this grid" in err
+
+
+def test_shards_split_cells_evenly_by_horizon():
+    spec = grid_mod.spec_from_dict(
+        {
+            **TINY,
+            "methods": ["her", "per", "uniform", "verified-cf"],
+            "envs": ["FetchReach", "FetchPush"],
+            "horizons": {"uniform": 1200},
+        }
+    )
+    cells = grid_mod.plan(spec)
+    shards = [grid_mod.shard(cells, i, 2) for i in range(2)]
+    runnable = [[c.index for c in s if c.runnable] for s in shards]
+    assert sorted(runnable[0] + runnable[1]) == [c.index for c in cells if c.runnable]
+    assert not set(runnable[0]) & set(runnable[1])
+    loads = [sum(cells[i].horizon for i in r) for r in runnable]
+    assert loads == [2000, 2000]  # 1200 + 400 + 400 on each
+
+
+# -- the paper comparison ------------------------------------------------------------------------------
+
+
+def _fake_cell(
+    method: str, env: str, finals: list[float], steps: int, provider=None
+) -> report_mod.CellResult:
+    cell = {
+        "method": method,
+        "env": env,
+        "label": method,
+        "horizon": steps,
+        "stand_in": provider == "geometric",
+        "provider": provider,
+        "seeds": [1, 2, 3],
+        "dir": "x",
+        "config_hash": "h",
+    }
+    return report_mod.CellResult(
+        cell,
+        "done",
+        "",
+        "x",
+        np.array([0, steps]),
+        np.array([[0, 0, 0], finals]),
+        [1, 2, 3],
+        stats=report_mod.seed_stats(finals),
+    )
+
+
+def test_paper_comparison_statements():
+    ref = {"method": "her", "env": "FetchSlide", "horizon": 250_000, "success": 0.18, "wording": "w"}
+    same = report_mod.compare_reference(ref, [_fake_cell("her", "FetchSlide", [0.15, 0.2, 0.25], 250_000)])
+    assert "inside our 95% CI" in same["statement"] and "horizon" not in same["statement"]
+    far = report_mod.compare_reference(ref, [_fake_cell("her", "FetchSlide", [0.6, 0.62, 0.64], 500_000)])
+    assert "different horizon (ours 500k, paper 250k)" in far["statement"]
+    assert "ours differ: higher by 0.44" in far["statement"]
+    vref = {
+        "method": "verified-cf",
+        "env": "FetchSlide",
+        "horizon": 500_000,
+        "success": 0.617,
+        "wording": "w",
+    }
+    stand_in = report_mod.compare_reference(
+        vref, [_fake_cell("verified-cf", "FetchSlide", [0.6, 0.6, 0.6], 500_000, provider="geometric")]
+    )
+    assert "provider=geometric" in stand_in["statement"] and "not a VLM" in stand_in["statement"]
+
+
+# -- Table 1 --------------------------------------------------------------------------------------------
+
+
+def _probe_run(root, name: str, variant: str, provider: str, model: str, dists, scores) -> None:
+    d = root / name
+    d.mkdir(parents=True)
+    row = {
+        "env": "FetchPush",
+        "variant": variant,
+        "provider": provider,
+        "model": model,
+        "judge": "anthropic:claude-opus-4-7",
+        "n": len(dists),
+    }
+    (d / "summary.json").write_text(json.dumps({"row": row, "metrics": {}}))
+    with open(d / "results.jsonl", "w") as f:
+        for i, (dist, (plaus, prog)) in enumerate(zip(dists, scores, strict=True)):
+            ep = {
+                "episode": i,
+                "proposal": {"ok": True, "proposal": {"teleport_distance": dist}},
+                "judgement": {"ok": True, "judgement": {"plausibility": plaus, "goal_progress": prog}},
+                "verified_success": None,
+            }
+            f.write(json.dumps(ep) + "\n")
+
+
+def test_table1_from_probe_outputs_with_fisher(tmp_path):
+    from mjx_vcf.vlm import probe
+
+    _probe_run(
+        tmp_path,
+        "opus",
+        "ACHIEVED_GOAL",
+        "anthropic",
+        "opus",
+        [0.01, 0.02, 0.0, 0.03],
+        [(0.2, 1.0), (0.4, 0.9), (0.6, 1.0), (0.6, 1.0)],
+    )
+    _probe_run(
+        tmp_path,
+        "gpt",
+        "ACHIEVED_GOAL",
+        "openai-compatible",
+        "gpt-4o",
+        [0.2, 0.1, 0.3, 0.08, 0.12, 0.2],
+        [(0.8, 0.8)] * 6,
+    )
+    # One real probe output (geometric rules, no judge), so the reader follows the probe's format.
+    assert (
+        probe.main(
+            [
+                "--env",
+                "FetchPush",
+                "--variant",
+                "ALL",
+                "--provider",
+                "geometric",
+                "--episodes",
+                "1",
+                "--out",
+                str(tmp_path / "real"),
+                "--no-verify",
+            ]
+        )
+        == 0
+    )
+    runs, notes = report_mod.find_probe_runs([str(tmp_path)])
+    rows = {r["id"]: r for r in report_mod.table1_rows(runs)}
+    assert not notes and set(rows) == {
+        "ACHIEVED_GOAL/anthropic:opus",
+        "ACHIEVED_GOAL/openai-compatible:gpt-4o",
+        "ALL/geometric:rules-v1",
+    }
+    opus = rows["ACHIEVED_GOAL/anthropic:opus"]
+    assert (opus["n"], opus["teleport_collapsed"], opus["teleport_n"]) == (4, 4, 4)
+    assert opus["plausibility"]["mean"] == pytest.approx(0.45)
+    assert opus["plausibility"]["se"] == pytest.approx(np.std([0.2, 0.4, 0.6, 0.6], ddof=1) / 2)
+    assert rows["ALL/geometric:rules-v1"]["plausibility"]["n"] == 0
+    c = report_mod.table1_contrast(
+        list(rows.values()), ["ACHIEVED_GOAL/openai-compatible:gpt-4o", "ACHIEVED_GOAL/anthropic:opus"]
+    )
+    assert (c["a"], c["b"]) == ([0, 6], [4, 4]) and c["p_value"] == pytest.approx(1 / 210)
+    section = report_mod._table1_section(
+        [str(tmp_path)], ["ACHIEVED_GOAL/openai-compatible:gpt-4o", "ACHIEVED_GOAL/anthropic:opus"], None
+    )
+    assert "4/4 (100%)" in section["markdown"] and "p = 0.00476" in section["markdown"]
+    assert "0.45 ± 0.10" in section["markdown"]
+    empty = report_mod._table1_section([str(tmp_path / "none")], None, None)
+    assert empty["markdown"].startswith("No probe data") and empty["rows"] == []
