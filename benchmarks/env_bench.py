@@ -105,12 +105,15 @@ def _replay(env, states, actions):
     return jax.jit(lambda s, acts: jax.lax.scan(body, s, acts)[1])(states, actions)
 
 
-def solver_sweep(task: str, settings: list[tuple[int, int]], batch: int, backend: str) -> list[dict]:
+def solver_sweep(
+    task: str, settings: list[tuple[int, int]], batch: int, backend: str, closed_loop: bool = False
+) -> list[dict]:
     """Throughput and parity cost of solver settings (reference: the first setting).
 
     Every setting replays the *same* actions (the reference setting's scripted-controller
     actions, which push the object) from the same resets, so the position errors are the
-    solver's doing; the closed-loop scripted success rate is measured under each setting too.
+    solver's doing. With ``closed_loop`` the scripted controller also runs closed-loop under each
+    setting (one more compile per setting; on a GPU each costs tens of seconds).
     """
     results = []
     ref_traj = None
@@ -119,9 +122,11 @@ def solver_sweep(task: str, settings: list[tuple[int, int]], batch: int, backend
     for iters, ls in settings:
         env = envs.make(task, backend=backend, solver_iterations=iters, ls_iterations=ls)
         states = block(jax.jit(jax.vmap(env.reset))(keys))
-        actions, closed_loop_success = _scripted_rollouts(env, states, task)
-        if ref_actions is None:
-            ref_actions = block(actions)
+        closed_loop_success = None
+        if ref_actions is None or closed_loop:
+            actions, closed_loop_success = _scripted_rollouts(env, states, task)
+            if ref_actions is None:
+                ref_actions = block(actions)
         t0 = time.perf_counter()
         traj = block(_replay(env, states, ref_actions))
         t_first = time.perf_counter() - t0
@@ -136,7 +141,9 @@ def solver_sweep(task: str, settings: list[tuple[int, int]], batch: int, backend
             "env_steps_per_s": batch * env.max_episode_steps / t,
             "compile_s": max(0.0, t_first - t),
             "final_success_replayed_actions": float(succ[-1].mean()),
-            "scripted_success_closed_loop": float(np.asarray(closed_loop_success).mean()),
+            "scripted_success_closed_loop": None
+            if closed_loop_success is None
+            else float(np.asarray(closed_loop_success).mean()),
         }
         if ref_traj is None:
             ref_traj = (grip, obj)
@@ -164,6 +171,9 @@ def main() -> None:
     ap.add_argument("--solver-sweep", default="", help="e.g. 100/50,10/10,4/8,2/4 (first = reference)")
     ap.add_argument("--sweep-batch", type=int, default=4096)
     ap.add_argument("--sweep-tasks", default="FetchPush,FetchSlide")
+    ap.add_argument(
+        "--sweep-closed-loop", action="store_true", help="closed-loop scripted success under every setting"
+    )
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args()
     tasks = [t for t in args.tasks.split(",") if t]
@@ -191,7 +201,7 @@ def main() -> None:
     if args.solver_sweep:
         settings = [tuple(int(x) for x in s.split("/")) for s in args.solver_sweep.split(",")]
         payload["solver_sweep"] = {
-            t: solver_sweep(t, settings, args.sweep_batch, args.backend)
+            t: solver_sweep(t, settings, args.sweep_batch, args.backend, args.sweep_closed_loop)
             for t in args.sweep_tasks.split(",")
             if t
         }

@@ -10,6 +10,16 @@ mkdir -p "$OUT" /tmp/runs
 part=${1:-a}
 log() { echo "[gpu_next $(date +%H:%M:%S)] $*"; }
 case "$part" in
+  p)  # issues 2/3: the probes that pick the Push-500k settings: the learner/physics split at 512 envs
+      # per seed, solver settings' cost and contact parity, XLA command buffers for while loops
+      timeout 220 python3 benchmarks/train_bench.py --env FetchPush --num-envs 512 --rounds 2 --backend mjx \
+        --out "$OUT" 2>&1 | grep -v -i "warp\|adroit"
+      timeout 200 python3 benchmarks/env_bench.py --tasks FetchPush --backend mjx --batches 1536 --steps 10 \
+        --solver-sweep 100/50,4/8,2/4 --sweep-batch 1536 --sweep-tasks FetchPush --out "$OUT" 2>&1 | grep -v -i "warp\|adroit"
+      XLA_FLAGS="$XLA_FLAGS --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE" \
+        timeout 110 python3 benchmarks/env_bench.py --tasks FetchPush --backend mjx --batches 1536 --steps 10 \
+        --out "$OUT/cmdbuf" 2>&1 | grep -v -i "warp\|adroit"
+      ;;
   a)  # issue 2: where the per-step time goes, and the XLA flags that could cut launch overhead
       for flags in "" "--xla_gpu_enable_command_buffer=" "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUSTOM_CALL,CONDITIONAL,WHILE"; do
         log "env bench with XLA_FLAGS+='$flags'"
@@ -26,9 +36,13 @@ case "$part" in
       timeout 250 python3 benchmarks/replay_bench.py --out "$OUT" --seeds 3 2>&1 | tail -20
       timeout 300 python3 benchmarks/verifier_bench.py --backend mjx --totals 1,16,256,1024,4096,16384 --out "$OUT" 2>&1 | grep -v -i "warp\|adroit"
       ;;
-  d)  # issue 3: FetchPush to 500k steps, 3 seeds (pick --num-envs from part a's numbers)
-      timeout 560 python3 -m mjx_vcf.train --env FetchPush --method her --steps 500000 --num-envs "${PUSH_N:-256}" \
-        --seeds 42,123,999 --checkpoint-every 1000000000 --out /tmp/runs/push_her --set tensorboard=false 2>&1 | grep -v -i "warp\|adroit"
+  d)  # issue 3: FetchPush to 500k steps, 3 seeds vmapped, one round (PUSH_N envs x 50 steps) per
+      # evaluation so the log separates compile, the warm-up round (physics + acting only) and the
+      # learning rounds; the run directory (without checkpoints) comes back even on a timeout
+      n=${PUSH_N:-512}
+      timeout ${PUSH_TIMEOUT:-555} python3 -m mjx_vcf.train --env FetchPush --method her --steps 500000 --num-envs "$n" \
+        --seeds 42,123,999 --out /tmp/runs/push_her_n$n --set tensorboard=false --set eval_every=$((n * 50)) \
+        --set checkpoint_every=1000000000 2>&1 | grep -v -i "warp\|adroit" | tail -30
       ;;
   e)  # issues 6 and 7: oracle-CF vs HER and the grid (one cell family per call)
       timeout 560 python3 -m mjx_vcf.cli grid experiments/fig1.yaml --out /tmp/runs/fig1 ${GRID_ONLY:+--only $GRID_ONLY} 2>&1 | tail -40

@@ -2,10 +2,11 @@
 
     python benchmarks/train_bench.py --env FetchPush --num-envs 16,64,256 --rounds 4
 
-For each ``num_envs`` (per seed; all seeds vmapped in one program) it times whole episode rounds
-(50 vector steps) twice: with uniform-random actions and no updates (physics + acting + replay
-insertion) and with learning on at UTD 1 (``num_envs`` updates per vector step). The difference is
-the learner's share. It prints env-steps/s and the projected wall-clock of 500k steps per seed.
+For each ``num_envs`` (per seed; all seeds vmapped in one program) it compiles the training
+program once (timed apart) and times whole episode rounds (50 vector steps): one in the
+uniform-random warm-up (physics + acting + replay insertion, no updates) and ``--rounds`` with
+learning on at UTD 1 (``num_envs`` updates per vector step). The difference is the learner's
+share. It prints env-steps/s and the projected wall-clock of 500k steps per seed.
 """
 
 from __future__ import annotations
@@ -18,37 +19,50 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from typing import Any
+
 import jax
+import numpy as np
 
 from benchmarks.common import write_result
 from mjx_vcf.config import TrainConfig
-from mjx_vcf.train import Program
+from mjx_vcf.train import HORIZON, Program
 
 
-def time_rounds(config: TrainConfig, rounds: int, learn: bool) -> dict[str, float]:
-    cfg = dataclasses.replace(config, warmup_steps=0 if learn else 10**9)
-    program = Program(cfg)
+def time_rounds(config: TrainConfig, rounds: int) -> dict[str, Any]:
+    """Compile one chunk of one round ahead of time, then run it: round 0 fills the buffer, round 1
+    is still in the uniform-random warm-up (physics + acting + insertion, no updates), rounds
+    2..rounds+1 learn at the config's UTD. One executable serves all of them: the warm-up/learning
+    switch is a traced ``lax.cond``, so the learning rounds cost no extra compile."""
+    program = Program(config)
     states, progress = program.init_states(program.seed_keys())
     t0 = time.perf_counter()
-    states, progress, _ = program.run_rounds(states, progress, 1)  # fills the buffer; compiles
-    jax.block_until_ready(states)
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    states, progress, metrics = program.run_rounds(states, progress, rounds)
-    jax.block_until_ready(states)
-    second = time.perf_counter() - t0  # includes compiling this chunk length
-    t0 = time.perf_counter()
-    states, progress, metrics = program.run_rounds(states, progress, rounds)
-    jax.block_until_ready(states)
-    t = time.perf_counter() - t0
-    steps_per_seed = rounds * program.steps_per_round
+    run = program.run_rounds.lower(states, progress, 1).compile()
+    compile_s = time.perf_counter() - t0
+    times, learning = [], []
+    for _ in range(rounds + 2):
+        t0 = time.perf_counter()
+        states, progress, metrics = run(states, progress)
+        jax.block_until_ready(states)
+        times.append(time.perf_counter() - t0)
+        learning.append(float(np.asarray(metrics["learning"]).mean()))
+    if learning[1] != 0.0 or min(learning[2:]) != 1.0:
+        raise RuntimeError(f"unexpected warm-up/learning pattern over rounds: {learning}")
+    phys, learn = times[1], float(np.mean(times[2:]))
+    per_round = program.steps_per_round
+    n_seeds = len(config.seeds)
     return {
-        "seconds": t,
-        "first_round_incl_compile_s": first,
-        "chunk_compile_plus_run_s": second,
-        "env_steps_per_s_per_seed": steps_per_seed / t,
-        "env_steps_per_s_all_seeds": steps_per_seed * len(cfg.seeds) / t,
-        "updates_per_s_per_seed": (rounds * 50 * program.updates_per_step / t) if learn else 0.0,
+        "compile_s": compile_s,
+        "first_round_s": times[0],
+        "physics_round_s": phys,
+        "learning_round_s": learn,
+        "learning_rounds_s": times[2:],
+        "physics_env_steps_per_s_all_seeds": per_round * n_seeds / phys,
+        "env_steps_per_s_per_seed": per_round / learn,
+        "env_steps_per_s_all_seeds": per_round * n_seeds / learn,
+        "updates_per_s_per_seed": HORIZON * program.updates_per_step / learn,
+        "ms_per_vector_step_physics": 1e3 * phys / HORIZON,
+        "ms_per_vector_step_learning": 1e3 * learn / HORIZON,
     }
 
 
@@ -75,28 +89,31 @@ def main() -> None:
             tensorboard=False,
             progress=False,
             **overrides,
-        ).validate()
-        physics = time_rounds(cfg, args.rounds, learn=False)
-        learning = time_rounds(cfg, args.rounds, learn=True)
-        per_step_phys = 1.0 / physics["env_steps_per_s_per_seed"]
-        per_step_all = 1.0 / learning["env_steps_per_s_per_seed"]
+        )
+        # Rounds 0 and 1 are warm-up (no updates), the rest learn: see time_rounds.
+        cfg = dataclasses.replace(cfg, warmup_steps=2 * n * HORIZON).validate()
+        t = time_rounds(cfg, args.rounds)
         row = {
             "num_envs": n,
             "seeds": len(cfg.seeds),
-            "physics_only": physics,
-            "with_learning": learning,
-            "learner_share": max(0.0, 1.0 - per_step_phys / per_step_all),
-            "projected_500k_steps_s": 500_000 * per_step_all,
+            **t,
+            "learner_share": max(0.0, 1.0 - t["physics_round_s"] / t["learning_round_s"]),
+            "projected_500k_steps_s": 500_000 / t["env_steps_per_s_per_seed"],
         }
         rows.append(row)
         print(
-            f"[train-bench] {args.env} N={n:>4} x {len(cfg.seeds)} seeds: physics-only "
-            f"{physics['env_steps_per_s_per_seed']:,.0f} steps/s/seed, with learning "
-            f"{learning['env_steps_per_s_per_seed']:,.0f} steps/s/seed ({learning['updates_per_s_per_seed']:,.0f} updates/s/seed); "
-            f"learner share {row['learner_share']:.0%}; 500k steps/seed in {row['projected_500k_steps_s'] / 60:.1f} min",
+            f"[train-bench] {args.env} N={n:>4} x {len(cfg.seeds)} seeds: compile {t['compile_s']:.0f} s; "
+            f"physics+acting {t['ms_per_vector_step_physics']:.1f} ms/vector step, with learning "
+            f"{t['ms_per_vector_step_learning']:.1f} ms ({t['env_steps_per_s_all_seeds']:,.0f} env-steps/s all seeds, "
+            f"{t['updates_per_s_per_seed']:,.0f} updates/s/seed); learner share {row['learner_share']:.0%}; "
+            f"500k steps/seed in {row['projected_500k_steps_s'] / 60:.1f} min",
             flush=True,
         )
-    write_result(args.out, f"train_throughput_{args.env}", {"command": " ".join(sys.argv), "rows": rows})
+    write_result(
+        args.out,
+        f"train_throughput_{args.env}",
+        {"command": " ".join(sys.argv), "device": str(jax.devices()[0]), "rows": rows},
+    )
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ import json
 import os
 import platform
 import shutil
+import sys
 import time
 import traceback
 from collections.abc import Iterable, Mapping, Sequence
@@ -622,8 +623,13 @@ def run_grid(
     stop_after: float | None = None,
     quiet: bool = False,
     report: bool = True,
+    jobs: int = 1,
+    worker_args: Sequence[str] = (),
 ) -> int:
-    """Run every selected cell that is not done; returns the exit status (1 if any cell failed)."""
+    """Run every selected cell that is not done; returns the exit status (1 if any cell failed).
+
+    ``jobs > 1`` trains up to that many cells at once, each in its own ``mjx-vcf grid --only``
+    worker process (``worker_args``: the spec path and the options every worker repeats)."""
     cells = plan(spec)
     chosen = select(cells, only)
     if shard_spec:
@@ -662,6 +668,9 @@ def run_grid(
         flush=True,
     )
     t_start = time.time()
+    if jobs > 1:
+        failed = _run_parallel(chosen, statuses, out_dir, jobs, worker_args, stop_after)
+        return _finish(out_dir, t_start, failed, report)
     spent_s, spent_work, failed = 0.0, 0, 0
     remaining = sum(c.horizon * len(c.seeds) for c in todo)
     for i, c in enumerate(chosen, 1):
@@ -694,6 +703,10 @@ def run_grid(
             f"[grid] {c.id}: {record['outcome']} ({format_seconds(record['wall_s'])}, {record['action']})",
             flush=True,
         )
+    return _finish(out_dir, t_start, failed, report)
+
+
+def _finish(out_dir: str, t_start: float, failed: int, report: bool) -> int:
     print(f"[grid] finished in {format_seconds(time.time() - t_start)}; {failed} cell(s) failed", flush=True)
     if report:
         from mjx_vcf.report import build_report
@@ -701,6 +714,89 @@ def run_grid(
         paths = build_report(out_dir)
         print(f"[grid] report: {paths['results_md']}", flush=True)
     return 1 if failed else 0
+
+
+WORKER_LOG = "grid_worker.log"
+
+
+def _run_parallel(
+    chosen: Sequence[Cell],
+    statuses: Mapping[int, CellStatus],
+    out_dir: str,
+    jobs: int,
+    worker_args: Sequence[str],
+    stop_after: float | None,
+) -> int:
+    """Train the runnable, unfinished cells of ``chosen`` in up to ``jobs`` concurrent worker
+    processes; returns how many failed.
+
+    Why processes on one accelerator: a cell's program is compiled on one CPU core for minutes and
+    then runs launch-bound (small kernels, host round trips of XLA's loops), leaving the GPU idle
+    most of the time; concurrent cells overlap their compiles and fill each other's gaps. (Several
+    accelerators are a different matter: mjx_vcf.distributed splits seeds over a device mesh.)
+    Each worker is ``mjx-vcf grid SPEC --only method=M,env=E`` and resumes / records exactly as a
+    sequential run does; its output goes to ``<cell>/grid_worker.log``. Workers do not preallocate
+    GPU memory (XLA_PYTHON_CLIENT_PREALLOCATE=false unless the caller set a memory policy)."""
+    import subprocess
+
+    env = dict(os.environ)
+    if "XLA_PYTHON_CLIENT_MEM_FRACTION" not in env:
+        env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    queue = [(i, c) for i, c in enumerate(chosen, 1) if c.runnable and statuses[c.index].status != "done"]
+    for i, c in enumerate(chosen, 1):
+        if not c.runnable or statuses[c.index].status == "done":
+            print(f"[grid] {_status_line(i, len(chosen), c, statuses[c.index])} -> skipped", flush=True)
+    running: dict[int, tuple[Cell, Any, Any, float]] = {}
+    t_start, failed = time.time(), 0
+    while queue or running:
+        while queue and len(running) < jobs:
+            if stop_after is not None and time.time() - t_start >= stop_after:
+                print(
+                    f"[grid] --stop-after {stop_after:.0f}s reached: not starting "
+                    f"{', '.join(c.id for _, c in queue)}",
+                    flush=True,
+                )
+                queue = []
+                break
+            i, c = queue.pop(0)
+            run_dir = os.path.join(out_dir, c.dir)
+            os.makedirs(run_dir, exist_ok=True)
+            log = open(os.path.join(run_dir, WORKER_LOG), "a")  # noqa: SIM115 (closed when the worker exits)
+            cmd = [
+                sys.executable, "-m", "mjx_vcf.cli", "grid", *worker_args, "--out", out_dir,
+                "--only", f"method={c.method},env={c.env}", "--no-report", "--quiet",
+            ]  # fmt: skip
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+            running[proc.pid] = (c, proc, log, time.time())
+            print(
+                f"[grid] {_status_line(i, len(chosen), c, statuses[c.index])} -> worker {proc.pid} "
+                f"({len(running)}/{jobs} running, {len(queue)} queued) | elapsed "
+                f"{format_seconds(time.time() - t_start)}",
+                flush=True,
+            )
+        time.sleep(0.5)
+        for pid, (c, proc, log, t0) in list(running.items()):
+            code = proc.poll()
+            if code is None:
+                continue
+            log.close()
+            del running[pid]
+            records = (
+                _read_json(os.path.join(out_dir, c.dir, RUNS_FILE))
+                if os.path.exists(os.path.join(out_dir, c.dir, RUNS_FILE))
+                else []
+            )
+            outcome = records[-1]["outcome"] if records else f"failed: worker exited {code} before training"
+            if code != 0 and outcome == "done":
+                outcome = f"failed: worker exited {code}"
+            if outcome != "done":
+                failed += 1
+            print(
+                f"[grid] {c.id}: {outcome} ({format_seconds(time.time() - t0)}, worker {pid}; log "
+                f"{os.path.join(out_dir, c.dir, WORKER_LOG)})",
+                flush=True,
+            )
+    return failed
 
 
 # ------------------------------------------------------------------------------------------------
@@ -722,6 +818,21 @@ def cmd_grid(args: argparse.Namespace) -> int:
         jax.config.update("jax_compilation_cache_dir", args.compile_cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     out_dir = args.out or os.path.join("results", spec.name)
+    if args.jobs < 1:
+        raise UserError(f"--jobs must be >= 1, got {args.jobs}")
+    # What every parallel worker repeats (the cell selection and --out are added per worker).
+    worker_args = [args.spec]
+    for flag, value in (
+        ("--vlm-provider", args.vlm_provider),
+        ("--vlm-model", args.vlm_model),
+        ("--vlm-base-url", args.vlm_base_url),
+        ("--vlm-cassette-dir", args.vlm_cassette_dir),
+        ("--compile-cache", args.compile_cache or _active_compile_cache()),
+    ):
+        if value:
+            worker_args += [flag, value]
+    for item in args.set or []:
+        worker_args += ["--set", item]
     return run_grid(
         spec,
         out_dir,
@@ -731,7 +842,16 @@ def cmd_grid(args: argparse.Namespace) -> int:
         stop_after=args.stop_after,
         quiet=args.quiet,
         report=not args.no_report,
+        jobs=args.jobs,
+        worker_args=worker_args,
     )
+
+
+def _active_compile_cache() -> str | None:
+    """The persistent compilation cache this process uses, if any (workers share it)."""
+    import jax
+
+    return jax.config.jax_compilation_cache_dir or os.environ.get("JAX_COMPILATION_CACHE_DIR") or None
 
 
 def add(subparsers: Any) -> None:
@@ -753,6 +873,13 @@ def add(subparsers: Any) -> None:
     g.add_argument("--set", action="append", metavar="KEY=VALUE", help="trainer override for every cell")
     g.add_argument("--shard", metavar="I/N", help="run only shard I of N (balanced by horizon)")
     g.add_argument("--stop-after", type=float, metavar="SECONDS", help="start no new cell after this long")
+    g.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        metavar="K",
+        help="train up to K cells at once, one worker process each (overlaps compiles; shares the GPU)",
+    )
     g.add_argument("--compile-cache", metavar="DIR", help="persistent XLA compilation cache directory")
     g.add_argument("--quiet", action="store_true", help="no per-chunk trainer progress lines")
     g.add_argument("--no-report", action="store_true", help="skip the report at the end")

@@ -437,6 +437,19 @@ class Trainer:
         self.total_rounds = max(1, math.ceil(config.total_steps / p.steps_per_round))
         evals_per_ckpt = max(1, round(config.checkpoint_every / (self.rounds_per_eval * p.steps_per_round)))
         self.rounds_per_ckpt = evals_per_ckpt * self.rounds_per_eval
+        # Compiled ahead of time per chunk length, so chunk times (and SPS) never include compiling.
+        self._executables: dict[int, Any] = {}
+        self.compile_s = 0.0
+
+    def _rounds_executable(self, states: SeedState, progress: Progress, n_rounds: int) -> Any:
+        """The compiled ``run_rounds`` for chunks of ``n_rounds`` (compiled on first use, timed)."""
+        exe = self._executables.get(n_rounds)
+        if exe is None:
+            t0 = time.time()
+            exe = self.program.run_rounds.lower(states, progress, n_rounds).compile()
+            self.compile_s += time.time() - t0
+            self._executables[n_rounds] = exe
+        return exe
 
     def _kept(self) -> str:
         """Which checkpoint a stopped run leaves to resume from (for error messages)."""
@@ -514,7 +527,6 @@ class Trainer:
             channel = HostVLMChannel(p)
         t_start = time.time()
         last_success = None
-        compile_s = 0.0
         try:
             if eval_index == 0:
                 success, returns = p.evaluate(states, p.eval_keys(0), c.eval_episodes)
@@ -524,8 +536,18 @@ class Trainer:
             while int(progress.rounds) < self.total_rounds:
                 done = int(progress.rounds)
                 n = min(self.rounds_per_eval, self.total_rounds - done)
+                compiled_before = self.compile_s
+                run_rounds = self._rounds_executable(states, progress, n)
+                if self.compile_s > compiled_before:
+                    log.write(
+                        "event",
+                        int(progress.env_steps),
+                        event="compiled",
+                        rounds=n,
+                        compile_s=self.compile_s - compiled_before,
+                    )
                 t0 = time.time()
-                states, progress, metrics = p.run_rounds(states, progress, n)
+                states, progress, metrics = run_rounds(states, progress)
                 vlm_out = metrics.pop("vlm_out", None)
                 health = jax.device_get(metrics.pop("health"))
                 _check_health(health, c.seeds, self._kept())
@@ -539,8 +561,6 @@ class Trainer:
                     )
                     vlm_metrics.update(channel.as_dict())
                 env_steps = int(progress.env_steps)
-                if done == 0 or (n != self.rounds_per_eval and compile_s == 0.0):
-                    compile_s = dt  # first call of this chunk length includes compilation
                 _check_finite({k: v for k, v in metrics.items()}, env_steps)
                 success, returns = p.evaluate(states, p.eval_keys(eval_index), c.eval_episodes)
                 success, returns = np.asarray(success), np.asarray(returns)
@@ -584,7 +604,7 @@ class Trainer:
             if last_success is not None
             else _last_logged_success(self.run_dir),
             "wall_s": wall,
-            "first_chunk_s_incl_compile": compile_s,
+            "compile_s": self.compile_s,
             "backend": p.env.config.backend,
             "device": str(jax.devices()[0]),
             "devices": p.layout.n_devices,

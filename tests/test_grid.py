@@ -116,6 +116,29 @@ def test_grid_runs_every_cell_and_reports(tiny_grid):
     assert {c["status"] for c in summary["cells"]} == {"done", "not-run-needs-VLM"}
 
 
+def test_parallel_workers_reproduce_the_sequential_grid(tiny_grid, tmp_path, capsys):
+    """--jobs 2: each cell trains in its own worker process, with exactly the sequential run's
+    numbers (CPU is deterministic), each worker's output in its cell's log, the report built once."""
+    spec, out = tiny_grid
+    par = str(tmp_path / "par")
+    assert main(["grid", spec, "--out", par, "--jobs", "2"]) == 0
+    text = capsys.readouterr().out
+    assert text.count("-> worker ") == 2 and "verified-cf" in text and "-> skipped" in text
+    for method in ("her", "per"):
+        seq_dir = os.path.join(out, "cells", "FetchReach", method)
+        par_dir = os.path.join(par, "cells", "FetchReach", method)
+        assert _eval_rows(par_dir) == _eval_rows(seq_dir), method
+        assert os.path.getsize(os.path.join(par_dir, grid_mod.WORKER_LOG)) > 0
+        runs = json.loads(_read(os.path.join(par_dir, "grid_runs.json")))
+        assert [r["outcome"] for r in runs] == ["done"]
+    assert _cells_csv(par)["FetchReach/her"]["mean"] == _cells_csv(out)["FetchReach/her"]["mean"]
+    # Nothing left to do: a second parallel invocation starts no worker.
+    assert main(["grid", spec, "--out", par, "--jobs", "2", "--no-report"]) == 0
+    assert "-> worker " not in capsys.readouterr().out
+    assert main(["grid", spec, "--out", par, "--jobs", "0"]) != 0
+    assert "--jobs must be >= 1, got 0" in capsys.readouterr().err
+
+
 def test_final_statistics_match_a_hand_computation(tiny_grid):
     _, out = tiny_grid
     run_dir = os.path.join(out, "cells", "FetchReach", "her")
