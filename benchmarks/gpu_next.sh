@@ -47,6 +47,11 @@ case "$part" in
   e)  # issues 6 and 7: oracle-CF vs HER and the grid (one cell family per call)
       timeout 560 python3 -m mjx_vcf.cli grid experiments/fig1.yaml --out /tmp/runs/fig1 ${GRID_ONLY:+--only $GRID_ONLY} 2>&1 | tail -40
       ;;
+  f)  # issue 7: every non-VLM cell (8 methods x 3 envs x 3 seeds) in one call, 24 worker processes
+      timeout ${GRID_TIMEOUT:-540} python3 -m mjx_vcf.cli grid experiments/gpu_session.yaml --out /tmp/runs/gpu_session \
+        --jobs ${GRID_JOBS:-24} --compile-cache /tmp/jax_cache 2>&1 | grep -v -i "warp\|adroit" | tail -40
+      nvidia-smi --query-gpu=name --format=csv,noheader > /tmp/runs/gpu_session/gpu.txt 2>/dev/null
+      ;;
   *) echo "unknown part $part"; exit 2 ;;
 esac
 (cd /tmp/runs && tar -cf "$OUT/runs_$part.tar" --exclude=checkpoints --exclude=tb . 2>/dev/null)
