@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# One `device` call = a queue of jobs under one time budget, so a call that finishes its main job
+# early spends the rest on the next owed measurement instead of idling.
+#   here:   bash benchmarks/device_prep.sh
+#   device: carry [".whl", ".devpkgs"], command `BUDGET=570 bash benchmarks/gpu_session.sh push,verifier,replay`
+# A job starts only if at least its minimum time is left, and is cut at the time left. Results land
+# in $OUT (benchmark JSONs) and $OUT/runs.tar (run directories without checkpoints).
+set -u
+source benchmarks/device_env.sh
+mkdir -p "$OUT" /tmp/runs
+budget=${BUDGET:-570}
+t0=$SECONDS
+left() { echo $((budget - (SECONDS - t0))); }
+job() { # name min_s max_s command...
+  local name=$1 min=$2 max=$3 l
+  shift 3
+  l=$(left)
+  if ((l < min)); then echo "[session] skip $name: ${l}s left, needs ${min}s"; return; fi
+  ((max > l)) && max=$l
+  echo "[session $(date +%T)] $name (up to ${max}s)"
+  timeout "$max" "$@" 2>&1 | grep -v -i "warp\|adroit" | tail -40
+  echo "[session $(date +%T)] $name done after $((SECONDS - t0))s of the call"
+}
+n=${PUSH_N:-512}
+for part in ${1//,/ }; do
+  case "$part" in
+    push)  # issue 3: FetchPush SAC+HER to 500k steps/seed, 3 seeds vmapped; one round per
+      # evaluation, so the log separates compile, the warm-up round (physics + acting) and learning
+      job push 300 555 python3 -m mjx_vcf.train --env FetchPush --method her --steps 500000 --num-envs "$n" \
+        --seeds 42,123,999 --out "/tmp/runs/push_her_n$n" --set tensorboard=false --set progress=false \
+        --set eval_every=$((n * 50)) --set checkpoint_every=1000000000 ;;
+    verifier)  # issue 6: batched verifier vs the serial C-MuJoCo baseline
+      job verifier 150 240 python3 benchmarks/verifier_bench.py --backend mjx --totals 16,1024,16384 --out "$OUT" ;;
+    replay)  # issue 4: sum-tree PER vs flashbax, and its share of a training step (3 seeds vmapped)
+      job replay 100 250 python3 benchmarks/replay_bench.py --out "$OUT" --seeds 3 ;;
+    grid)  # issue 7: every non-VLM cell, 24 worker processes
+      job grid 400 540 python3 -m mjx_vcf.cli grid experiments/gpu_session.yaml --out /tmp/runs/gpu_session \
+        --jobs "${GRID_JOBS:-24}" --compile-cache /tmp/jax_cache ;;
+    sweep)  # issue 2: solver settings' throughput and contact parity at the training batch
+      job sweep 150 220 python3 benchmarks/env_bench.py --tasks FetchPush --backend mjx --batches 1536 --steps 10 \
+        --solver-sweep 100/50,4/8,2/4 --sweep-batch 1536 --sweep-tasks FetchPush --out "$OUT" ;;
+    trainbench)  # issue 3: physics vs learner per vector step at two env counts
+      job trainbench 150 240 python3 benchmarks/train_bench.py --env FetchPush --num-envs 128,512 --rounds 2 \
+        --backend mjx --out "$OUT" ;;
+    *) echo "[session] unknown part $part" ;;
+  esac
+done
+nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT/gpu.txt" 2>/dev/null
+(cd /tmp/runs && tar -cf "$OUT/runs.tar" --exclude=checkpoints --exclude=tb . 2>/dev/null)
+ls -la "$OUT"
