@@ -29,8 +29,16 @@ for part in ${1//,/ }; do
       job push 300 555 python3 -m mjx_vcf.train --env FetchPush --method her --steps 500000 --num-envs "$n" \
         --seeds 42,123,999 --out "/tmp/runs/push_her_n$n" --set tensorboard=false --set progress=false \
         --set eval_every=$((n * 50)) --set checkpoint_every=1000000000 ;;
-    verifier)  # issue 6: batched verifier vs the serial C-MuJoCo baseline
+    verifier)  # issue 6: batched verifier vs the serial C-MuJoCo baseline (Fetch's Newton 100/50)
       job verifier 150 240 python3 benchmarks/verifier_bench.py --backend mjx --totals 16,1024,16384 --out "$OUT" ;;
+    verifier10)  # issue 6: the same under the solver cap 10/10 (PARITY.md, "Solver settings")
+      job verifier10 150 240 python3 benchmarks/verifier_bench.py --backend mjx --totals 1024,16384 \
+        --solver-iterations 10 --ls-iterations 10 --out "$OUT/solver10" ;;
+    push10)  # issue 3: the Push run under the solver cap 10/10 (only once `sweep` showed MJX parity)
+      job push10 300 555 python3 -m mjx_vcf.train --env FetchPush --method her --steps 500000 --num-envs "$n" \
+        --seeds 42,123,999 --out "/tmp/runs/push_her_n${n}_solver10" --set tensorboard=false --set progress=false \
+        --set eval_every=$((n * 50)) --set checkpoint_every=1000000000 --set solver_iterations=10 \
+        --set ls_iterations=10 ;;
     replay)  # issue 4: sum-tree PER vs flashbax, and its share of a training step (3 seeds vmapped)
       job replay 100 250 python3 benchmarks/replay_bench.py --out "$OUT" --seeds 3 ;;
     grid)  # issue 7: every non-VLM cell, 24 worker processes
@@ -38,7 +46,7 @@ for part in ${1//,/ }; do
         --jobs "${GRID_JOBS:-24}" --compile-cache /tmp/jax_cache ;;
     sweep)  # issue 2: solver settings' throughput and contact parity at the training batch
       job sweep 150 220 python3 benchmarks/env_bench.py --tasks FetchPush --backend mjx --batches 1536 --steps 10 \
-        --solver-sweep 100/50,4/8,2/4 --sweep-batch 1536 --sweep-tasks FetchPush --out "$OUT" ;;
+        --solver-sweep 100/50,10/10,4/8 --sweep-batch 1536 --sweep-tasks FetchPush --out "$OUT" ;;
     trainbench)  # issue 3: physics vs learner per vector step at two env counts
       job trainbench 150 240 python3 benchmarks/train_bench.py --env FetchPush --num-envs 128,512 --rounds 2 \
         --backend mjx --out "$OUT" ;;

@@ -128,6 +128,8 @@ def main() -> None:
     ap.add_argument("--totals", default="1,16,256,1024,4096,16384")
     ap.add_argument("--forks", type=int, default=256, help="forks per call (candidates split over them)")
     ap.add_argument("--serial-calls", type=int, default=50)
+    ap.add_argument("--solver-iterations", type=int, default=None, help="override Fetch's Newton 100")
+    ap.add_argument("--ls-iterations", type=int, default=None, help="override Fetch's line search 50")
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
@@ -138,8 +140,29 @@ def main() -> None:
         print(
             f"[serial] gymnasium env.step: {gym_ms:.2f} ms/call ({1e3 / gym_ms:,.1f} proposals/s)", flush=True
         )
-    env = envs.make(args.task, backend=args.backend)
-    rows = []
+    env = envs.make(
+        args.task,
+        backend=args.backend,
+        solver_iterations=args.solver_iterations,
+        ls_iterations=args.ls_iterations,
+    )
+    rows: list[dict] = []
+
+    def save() -> None:  # after every point: a run cut by a time limit keeps what it measured
+        write_result(
+            args.out,
+            f"verifier_{args.task}",
+            {
+                "command": " ".join(sys.argv),
+                "backend": env.config.backend,
+                "solver": [env.model.opt.iterations, env.model.opt.ls_iterations],
+                "serial_ms_per_call_raw_mujoco": raw_ms,
+                "serial_ms_per_call_gymnasium": gym_ms,
+                "paper_serial_ms_per_call": 17.6,
+                "batched": rows,
+            },
+        )
+
     for total in [int(x) for x in args.totals.split(",")]:
         row = batched(env, total, args.forks)
         row["speedup_vs_raw_serial"] = row["proposals_per_s"] / (1e3 / raw_ms)
@@ -152,18 +175,7 @@ def main() -> None:
             f"(compile {row['compile_s']:.1f}s)",
             flush=True,
         )
-    write_result(
-        args.out,
-        f"verifier_{args.task}",
-        {
-            "command": " ".join(sys.argv),
-            "backend": env.config.backend,
-            "serial_ms_per_call_raw_mujoco": raw_ms,
-            "serial_ms_per_call_gymnasium": gym_ms,
-            "paper_serial_ms_per_call": 17.6,
-            "batched": rows,
-        },
-    )
+        save()
 
 
 if __name__ == "__main__":

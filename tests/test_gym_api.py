@@ -249,3 +249,32 @@ def test_sb3_her_replay_buffer_runs_unchanged():
     sample = buffer.sample(64)
     assert set(np.unique(sample.rewards.numpy())) <= {-1.0, 0.0}
     env.close()
+
+
+def test_functional_envs_import_without_gymnasium(tmp_path):
+    """GPU images ship without gymnasium: ``import envs`` and the functional envs must still work
+    there (the gymnasium front door is optional)."""
+    import os
+    import subprocess
+    import sys
+
+    blocker = tmp_path / "sitecustomize.py"
+    blocker.write_text(
+        "import sys\n"
+        "class _Block:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'gymnasium' or name.startswith('gymnasium.'):\n"
+        "            raise ModuleNotFoundError(f'No module named {name!r}', name=name)\n"
+        "sys.meta_path.insert(0, _Block())\n"
+    )
+    code = (
+        "import envs, jax\n"
+        "assert not hasattr(envs, 'register_gymnasium')\n"
+        "env = envs.make('FetchReach', backend='mujoco')\n"
+        "s = env.reset(jax.random.PRNGKey(0))\n"
+        "print('ok', s.obs['observation'].shape)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}:{os.getcwd()}", "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "ok (10,)" in out.stdout
