@@ -28,7 +28,7 @@ import yaml
 
 from mjx_vcf.cli import UserError
 from mjx_vcf.grid import NOT_RUN_VLM, RUNS_FILE, cell_status, format_steps, load_grid
-from mjx_vcf.runlog import json_or_none, read_evals
+from mjx_vcf.runlog import json_or_none, read_evals, read_train
 
 CONFIDENCE = 0.95
 PROBE_VARIANT_ORDER = ("NARRATIVE", "ACTION", "ACHIEVED_GOAL", "ALL")
@@ -233,7 +233,8 @@ def load_cell(out_dir: str, cell: Mapping[str, Any]) -> CellResult:
         with open(summary_path) as f:
             summary = json.load(f)
         res.wall_s = summary.get("wall_s")
-        res.compile_s = summary.get("first_chunk_s_incl_compile")
+        # Older runs stored their first chunk's time including compilation under another name.
+        res.compile_s = summary.get("compile_s", summary.get("first_chunk_s_incl_compile"))
         if len(steps):
             res.stats = seed_stats(res.final)
     return res
@@ -294,7 +295,7 @@ def cell_row(r: CellResult, seeds: Sequence[int]) -> dict[str, Any]:
         {
             "eval_episodes_per_seed": c.get("eval_episodes"),
             "wall_s": r.wall_s,
-            "first_chunk_s_incl_compile": r.compile_s,
+            "compile_s": r.compile_s,
             "backend": r.backend,
             "device": r.device,
             "machine": r.machine,
@@ -664,6 +665,123 @@ def plot_learning_curves(grid: Mapping[str, Any], results: Sequence[CellResult],
     return paths
 
 
+CF_KEYS = ("cf_proposals", "cf_accepted", "cf_written", "cf_buffer_share")
+
+
+@dataclasses.dataclass
+class ChannelCurve:
+    """A counterfactual cell's channel over training (per seed, one point per logged chunk)."""
+
+    env: str
+    label: str
+    steps: np.ndarray  # [K]
+    proposals: np.ndarray  # [K, seeds] forks given proposals per round
+    accepted: np.ndarray  # [K, seeds] forks with an accepted candidate per round
+    buffer_share: np.ndarray  # [K, seeds] CF episodes / stored episodes at the chunk's end
+
+    @property
+    def acceptance(self) -> np.ndarray:
+        """[K, seeds] accepted / proposed (NaN where nothing was proposed: cold start)."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self.proposals > 0, self.accepted / self.proposals, np.nan)
+
+    def overall_acceptance(self) -> float:
+        total = float(np.sum(self.proposals))
+        return float(np.sum(self.accepted)) / total if total > 0 else math.nan
+
+
+def channel_curves(results: Sequence[CellResult]) -> list[ChannelCurve]:
+    """Every cell that logged counterfactual-channel metrics (the CF methods)."""
+    curves = []
+    for r in results:
+        path = os.path.join(r.run_dir, "metrics.jsonl")
+        if not os.path.exists(path):
+            continue
+        steps, v = read_train(r.run_dir, CF_KEYS)
+        if len(steps):
+            curves.append(
+                ChannelCurve(
+                    r.cell["env"], r.label, steps, v["cf_proposals"], v["cf_accepted"], v["cf_buffer_share"]
+                )
+            )
+    return curves
+
+
+def plot_channels(grid: Mapping[str, Any], curves: Sequence[ChannelCurve], stem: str) -> list[str]:
+    """Acceptance rate and CF buffer share over training: rows envs, columns the two measures;
+    mean over seeds bold, each seed thin (the cold-start "signal extinction" shows as gaps)."""
+    plt = _pyplot()
+    envs = [e for e in grid["envs"] if any(c.env == e for c in curves)]
+    labels = list(dict.fromkeys(c.label for c in curves))
+    colors = plt.get_cmap("tab10")
+    fig, axes = plt.subplots(len(envs), 2, figsize=(9, 2.4 * len(envs) + 0.6), squeeze=False)
+    for e, env in enumerate(envs):
+        for c in (c for c in curves if c.env == env):
+            col = colors(labels.index(c.label) % 10)
+            for j, values in enumerate((c.acceptance, c.buffer_share)):
+                ax = axes[e, j]
+                ax.plot(c.steps, values, color=col, alpha=0.3, lw=0.7)
+                # Mean over the seeds that proposed anything (NaN where none did: cold start).
+                counts = np.sum(np.isfinite(values), axis=1)
+                mean = np.where(counts > 0, np.nansum(values, axis=1) / np.maximum(counts, 1), np.nan)
+                ax.plot(c.steps, mean, color=col, lw=1.6, label=c.label)
+        for j, name in enumerate(
+            ("acceptance rate (accepted / proposed forks)", "CF share of stored episodes")
+        ):
+            ax = axes[e, j]
+            ax.set_title(f"{env}: {name}", fontsize=8)
+            ax.set_ylim(-0.02, 1.02)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, frameon=False)
+    for j in range(2):
+        axes[-1, j].set_xlabel("env steps per seed")
+    fig.suptitle(_title(grid, "counterfactual channels (seeds thin, mean bold)"), fontsize=9)
+    fig.tight_layout()
+    paths = _save(fig, stem)
+    plt.close(fig)
+    return paths
+
+
+def _channels_section(curves: Sequence[ChannelCurve]) -> list[str]:
+    if not curves:
+        return []
+    rows = []
+    for c in curves:
+        last = c.buffer_share[-1]
+        rows.append(
+            [
+                c.env,
+                c.label,
+                f"{float(np.mean(c.proposals)):.2f}",
+                f"{c.overall_acceptance():.3f}"
+                if not math.isnan(c.overall_acceptance())
+                else "— (none proposed)",
+                " / ".join(f"{v:.3f}" for v in last),
+            ]
+        )
+    return [
+        "## Counterfactual channels",
+        "",
+        "Forks given proposals per seed and round, the share of them with an accepted (verified) "
+        "candidate over the whole run, and the counterfactual share of stored episodes at the end "
+        "(per seed). Over training: `cf_channels.png` / `.pdf`.",
+        "",
+        _md_table(
+            [
+                "env",
+                "method",
+                "proposed forks / round / seed",
+                "acceptance (whole run)",
+                "final CF buffer share",
+            ],
+            rows,
+        ),
+        "",
+        "![counterfactual channels](cf_channels.png)",
+        "",
+    ]
+
+
 # ------------------------------------------------------------------------------------------------
 # RESULTS.md
 # ------------------------------------------------------------------------------------------------
@@ -683,6 +801,7 @@ def _results_md(
     averages: Sequence[Mapping[str, Any]],
     table1: Mapping[str, Any],
     reference: Mapping[str, Any] | None,
+    channels: Sequence[ChannelCurve] = (),
 ) -> str:
     seeds = grid["seeds"]
     parts = [f"# Results: {grid['name']}", ""]
@@ -762,6 +881,7 @@ def _results_md(
         "PDF versions: `fig1.pdf`, `learning_curves.pdf`; every cell's own curve (each seed) is "
         "`cells/<env>/<method>/learning_curve.png`.",
         "",
+        *_channels_section(channels),
         "## Beside the paper",
         "",
     ]
@@ -934,6 +1054,9 @@ def build_report(
         "fig1": plot_figure1(grid, results, os.path.join(out_dir, "fig1")),
         "learning_curves": plot_learning_curves(grid, results, os.path.join(out_dir, "learning_curves")),
     }
+    channels = channel_curves(results)
+    if channels:
+        paths["cf_channels"] = plot_channels(grid, channels, os.path.join(out_dir, "cf_channels"))
     if table1["rows"]:
         t1_rows = [
             {k: (json.dumps(v) if isinstance(v, (dict, list)) else v) for k, v in r.items()}
@@ -962,7 +1085,7 @@ def build_report(
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
     paths["summary_json"] = os.path.join(out_dir, "summary.json")
-    md = _results_md(out_dir, grid, results, comparisons, averages, table1, reference)
+    md = _results_md(out_dir, grid, results, comparisons, averages, table1, reference, channels)
     paths["results_md"] = os.path.join(out_dir, "RESULTS.md")
     with open(paths["results_md"], "w") as f:
         f.write(md)

@@ -189,6 +189,21 @@ def read_evals(run_dir: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
     return np.asarray(steps), np.asarray(succ, dtype=np.float64), seeds
 
 
+def read_train(run_dir: str, keys: tuple[str, ...]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(env_steps [K], {key: [K, seeds]}) of the run's training rows that carry every key (each
+    row's values are that chunk's per-round means)."""
+    steps, values = [], {k: [] for k in keys}
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        for line in f:
+            r = json_or_none(line)
+            if r is None or r.get("kind") != "train" or any(k not in r for k in keys):
+                continue
+            steps.append(r["env_steps"])
+            for k in keys:
+                values[k].append(r[k])
+    return np.asarray(steps), {k: np.asarray(v, dtype=np.float64) for k, v in values.items()}
+
+
 def plot_learning_curve(run_dir: str, title: str, out_path: str | None = None) -> str:
     """Success rate vs env steps: each seed thin, mean bold with a +-SE band. Returns the PNG path."""
     import matplotlib

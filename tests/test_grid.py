@@ -459,3 +459,43 @@ def test_table1_from_probe_outputs_with_fisher(tmp_path):
     assert "0.45 ± 0.10" in section["markdown"]
     empty = report_mod._table1_section([str(tmp_path / "none")], None, None)
     assert empty["markdown"].startswith("No probe data") and empty["rows"] == []
+
+
+def test_counterfactual_channel_curves_and_section(tmp_path):
+    """The report's channel view from a CF cell's logged metrics: acceptance = accepted / proposed
+    per chunk (undefined, not 0, while nothing is proposed), the whole-run rate weights chunks by
+    their proposals, and non-CF cells are left out."""
+    cf_dir, her_dir = tmp_path / "cf", tmp_path / "her"
+    for d in (cf_dir, her_dir):
+        d.mkdir()
+    rows = [
+        {"kind": "event", "env_steps": 0, "event": "start", "seeds": [1, 2]},
+        {"kind": "train", "env_steps": 100, "cf_proposals": [0.0, 0.0], "cf_accepted": [0.0, 0.0],
+         "cf_written": [0.0, 0.0], "cf_buffer_share": [0.0, 0.0]},
+        {"kind": "train", "env_steps": 200, "cf_proposals": [4.0, 2.0], "cf_accepted": [3.0, 2.0],
+         "cf_written": [3.0, 2.0], "cf_buffer_share": [0.1, 0.05]},
+        {"kind": "train", "env_steps": 300, "cf_proposals": [4.0, 4.0], "cf_accepted": [1.0, 4.0],
+         "cf_written": [1.0, 4.0], "cf_buffer_share": [0.12, 0.15]},
+    ]  # fmt: skip
+    (cf_dir / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    (her_dir / "metrics.jsonl").write_text(
+        json.dumps({"kind": "train", "env_steps": 100, "critic_loss": [0.1, 0.2]}) + "\n"
+    )
+
+    def result(label, run_dir):
+        cell = {"env": "FetchPush", "label": label, "seeds": [1, 2]}
+        return report_mod.CellResult(cell, "done", "", str(run_dir), np.zeros(0), np.zeros((0, 2)), [1, 2])
+
+    curves = report_mod.channel_curves([result("oracle-cf", cf_dir), result("her", her_dir)])
+    assert [c.label for c in curves] == ["oracle-cf"]
+    c = curves[0]
+    assert c.steps.tolist() == [100, 200, 300]
+    acc = c.acceptance
+    assert np.all(np.isnan(acc[0])) and acc[1].tolist() == [0.75, 1.0] and acc[2].tolist() == [0.25, 1.0]
+    assert math.isclose(c.overall_acceptance(), (3 + 2 + 1 + 4) / (4 + 2 + 4 + 4))
+    text = "\n".join(report_mod._channels_section(curves))
+    assert "| FetchPush | oracle-cf | 2.33 | 0.714 | 0.120 / 0.150 |" in text
+    paths = report_mod.plot_channels(
+        {"envs": ["FetchPush"], "name": "t", "seeds": [1, 2]}, curves, str(tmp_path / "ch")
+    )
+    assert all(os.path.getsize(p) > 0 for p in paths)
