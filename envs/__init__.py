@@ -12,6 +12,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from envs.base import EnvConfig, FetchEnv, State
+
 try:  # mjx_vcf/Fetch*-v4 ids; gymnasium is optional for the functional envs (GPU images lack it)
     from envs.gym_registration import register_gymnasium as register_gymnasium
 except ModuleNotFoundError as e:
