@@ -157,6 +157,15 @@ def result_path(args: argparse.Namespace, kind: str, seed: int) -> str:
     return os.path.join(args.out, f"{run_name(args)}_{kind}_seed{seed}.json")
 
 
+def stored_result(args: argparse.Namespace, kind: str, seed: int) -> dict[str, Any] | None:
+    """The (env, seed) result file of this budget, finished or not; None when there is none."""
+    path = result_path(args, kind, seed)
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
 def train_one(args: argparse.Namespace, kind: str, seed: int) -> dict[str, Any]:
     """Train (or resume) one (env, seed) and write its result file; returns the result."""
     import torch
@@ -184,18 +193,16 @@ def train_one(args: argparse.Namespace, kind: str, seed: int) -> dict[str, Any]:
         "finished": False,
     }
     model = None
-    if os.path.exists(ckpt + ".zip") and os.path.exists(path):
-        with open(path) as f:
-            stored = json.load(f)
-        if stored["config"] == config:
-            result = stored
-            model = TQC.load(ckpt + ".zip", env=env, device="cpu")
-            model.load_replay_buffer(ckpt + "_buffer.pkl")
-            at = model.num_timesteps
-            # Drop what was logged after the checkpoint: those steps are trained again.
-            result["curve"] = [c for c in result["curve"] if c["step"] <= at]
-            result["train_episodes"] = [e for e in result["train_episodes"] if e[0] <= at]
-            print(f"[{kind} seed {seed}] resuming at step {at}", flush=True)
+    stored = stored_result(args, kind, seed) if os.path.exists(ckpt + ".zip") else None
+    if stored is not None and stored["config"] == config:
+        result = stored
+        model = TQC.load(ckpt + ".zip", env=env, device="cpu")
+        model.load_replay_buffer(ckpt + "_buffer.pkl")
+        at = model.num_timesteps
+        # Drop what was logged after the checkpoint: those steps are trained again.
+        result["curve"] = [c for c in result["curve"] if c["step"] <= at]
+        result["train_episodes"] = [e for e in result["train_episodes"] if e[0] <= at]
+        print(f"[{kind} seed {seed}] resuming at step {at}", flush=True)
     if model is None:
         model = TQC(
             "MultiInputPolicy",
@@ -308,12 +315,9 @@ def report(args: argparse.Namespace, kinds: list[str], seeds: list[int]) -> dict
     runs: dict[str, list[dict[str, Any]]] = {k: [] for k in kinds}
     for kind in kinds:
         for seed in seeds:
-            path = result_path(args, kind, seed)
-            if os.path.exists(path):
-                with open(path) as f:
-                    r = json.load(f)
-                if r["finished"]:
-                    runs[kind].append(r)
+            r = stored_result(args, kind, seed)
+            if r is not None and r["finished"]:
+                runs[kind].append(r)
     summary: dict[str, Any] = {
         "command": " ".join(sys.argv),
         "task": args.task,
@@ -414,13 +418,10 @@ def main() -> None:
         # Interleave envs per seed, so a run cut short still has matched pairs.
         for seed in seeds:
             for kind in kinds:
-                path = result_path(args, kind, seed)
-                if os.path.exists(path):
-                    with open(path) as f:
-                        stored = json.load(f)
-                    if stored["finished"] and stored["config"] == config:
-                        print(f"[{kind} seed {seed}] done already: {path}", flush=True)
-                        continue
+                stored = stored_result(args, kind, seed)
+                if stored is not None and stored["finished"] and stored["config"] == config:
+                    print(f"[{kind} seed {seed}] done already: {result_path(args, kind, seed)}", flush=True)
+                    continue
                 train_one(args, kind, seed)
     report(args, kinds, seeds)
 

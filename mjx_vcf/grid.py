@@ -451,6 +451,12 @@ class CellStatus:
     detail: str = ""
 
 
+def read_runs(run_dir: str) -> list[dict[str, Any]]:
+    """The cell's invocation records (grid_runs.json), oldest first; [] before its first run."""
+    path = os.path.join(run_dir, RUNS_FILE)
+    return _read_json(path) if os.path.exists(path) else []
+
+
 def _read_json(path: str) -> Any:
     with open(path) as f:
         return json.load(f)
@@ -600,9 +606,7 @@ def run_cell(cell: Cell, out_dir: str, *, quiet: bool = False) -> dict[str, Any]
         with open(os.path.join(run_dir, ERROR_FILE), "w") as f:
             f.write(f"{type(e).__name__}: {e}\n\n{traceback.format_exc()}")
     record["wall_s"] = time.time() - t0
-    runs_path = os.path.join(run_dir, RUNS_FILE)
-    runs = _read_json(runs_path) if os.path.exists(runs_path) else []
-    _write_json_atomic(runs_path, [*runs, record])
+    _write_json_atomic(os.path.join(run_dir, RUNS_FILE), [*read_runs(run_dir), record])
     return record
 
 
@@ -781,11 +785,7 @@ def _run_parallel(
                 continue
             log.close()
             del running[pid]
-            records = (
-                _read_json(os.path.join(out_dir, c.dir, RUNS_FILE))
-                if os.path.exists(os.path.join(out_dir, c.dir, RUNS_FILE))
-                else []
-            )
+            records = read_runs(os.path.join(out_dir, c.dir))
             outcome = records[-1]["outcome"] if records else f"failed: worker exited {code} before training"
             if code != 0 and outcome == "done":
                 outcome = f"failed: worker exited {code}"

@@ -27,8 +27,8 @@ import numpy as np
 import yaml
 
 from mjx_vcf.cli import UserError
-from mjx_vcf.grid import NOT_RUN_VLM, RUNS_FILE, cell_status, format_steps, load_grid
-from mjx_vcf.runlog import json_or_none, read_evals, read_train
+from mjx_vcf.grid import NOT_RUN_VLM, cell_status, format_steps, load_grid, read_runs
+from mjx_vcf.runlog import metrics_rows, read_evals, read_train
 
 CONFIDENCE = 0.95
 PROBE_VARIANT_ORDER = ("NARRATIVE", "ACTION", "ACHIEVED_GOAL", "ALL")
@@ -171,13 +171,11 @@ class CellResult:
 def _events(run_dir: str) -> tuple[dict[str, Any] | None, int]:
     """(the first 'start' event, number of 'resume' events) of a run's metrics.jsonl."""
     start, resumes = None, 0
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        for line in f:
-            r = json_or_none(line) or {}  # a run killed mid-write leaves a torn last line
-            if r.get("kind") == "event" and r.get("event") == "start" and start is None:
-                start = r
-            elif r.get("kind") == "event" and r.get("event") == "resume":
-                resumes += 1
+    for r in metrics_rows(run_dir):
+        if r.get("kind") == "event" and r.get("event") == "start" and start is None:
+            start = r
+        elif r.get("kind") == "event" and r.get("event") == "resume":
+            resumes += 1
     return start, resumes
 
 
@@ -186,10 +184,8 @@ def _machine(run_dir: str, start: Mapping[str, Any] | None) -> str:
     parts = []
     if start:
         parts.append(f"{start.get('device', '?')} ({start.get('backend', '?')})")
-    path = os.path.join(run_dir, RUNS_FILE)
-    if os.path.exists(path):
-        with open(path) as f:
-            runs = json.load(f)
+    runs = read_runs(run_dir)
+    if runs:  # run_cell writes the file with its first record, so absent == empty
         kinds = []
         for r in runs:
             k = f"{r.get('device_kind', '?')}" + (
@@ -665,7 +661,7 @@ def plot_learning_curves(grid: Mapping[str, Any], results: Sequence[CellResult],
     return paths
 
 
-CF_KEYS = ("cf_proposals", "cf_accepted", "cf_written", "cf_buffer_share")
+CF_KEYS = ("cf_proposals", "cf_accepted", "cf_buffer_share")
 
 
 @dataclasses.dataclass

@@ -11,7 +11,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -172,20 +172,24 @@ def format_seconds(seconds: float) -> str:
     return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
 
 
+def metrics_rows(run_dir: str) -> Iterator[dict[str, Any]]:
+    """The rows of a run's metrics.jsonl, skipping a torn last line (a run killed mid-write)."""
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        for line in f:
+            r = json_or_none(line)
+            if r is not None:
+                yield r
+
+
 def read_evals(run_dir: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """(env_steps [K], success [K, seeds], seeds) from a run's metrics.jsonl."""
     steps, succ, seeds = [], [], []
-    path = os.path.join(run_dir, "metrics.jsonl")
-    with open(path) as f:
-        for line in f:
-            r = json_or_none(line)  # a run killed mid-write leaves a torn last line
-            if r is None:
-                continue
-            if r.get("kind") == "eval":
-                steps.append(r["env_steps"])
-                succ.append(r["success_rate"])
-            elif r.get("kind") == "event" and r.get("event") == "start":
-                seeds = r.get("seeds", seeds)
+    for r in metrics_rows(run_dir):
+        if r.get("kind") == "eval":
+            steps.append(r["env_steps"])
+            succ.append(r["success_rate"])
+        elif r.get("kind") == "event" and r.get("event") == "start":
+            seeds = r.get("seeds", seeds)
     return np.asarray(steps), np.asarray(succ, dtype=np.float64), seeds
 
 
@@ -193,14 +197,12 @@ def read_train(run_dir: str, keys: tuple[str, ...]) -> tuple[np.ndarray, dict[st
     """(env_steps [K], {key: [K, seeds]}) of the run's training rows that carry every key (each
     row's values are that chunk's per-round means)."""
     steps, values = [], {k: [] for k in keys}
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        for line in f:
-            r = json_or_none(line)
-            if r is None or r.get("kind") != "train" or any(k not in r for k in keys):
-                continue
-            steps.append(r["env_steps"])
-            for k in keys:
-                values[k].append(r[k])
+    for r in metrics_rows(run_dir):
+        if r.get("kind") != "train" or any(k not in r for k in keys):
+            continue
+        steps.append(r["env_steps"])
+        for k in keys:
+            values[k].append(r[k])
     return np.asarray(steps), {k: np.asarray(v, dtype=np.float64) for k, v in values.items()}
 
 

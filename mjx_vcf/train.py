@@ -441,16 +441,6 @@ class Trainer:
         self._executables: dict[int, Any] = {}
         self.compile_s = 0.0
 
-    def _rounds_executable(self, states: SeedState, progress: Progress, n_rounds: int) -> Any:
-        """The compiled ``run_rounds`` for chunks of ``n_rounds`` (compiled on first use, timed)."""
-        exe = self._executables.get(n_rounds)
-        if exe is None:
-            t0 = time.time()
-            exe = self.program.run_rounds.lower(states, progress, n_rounds).compile()
-            self.compile_s += time.time() - t0
-            self._executables[n_rounds] = exe
-        return exe
-
     def _kept(self) -> str:
         """Which checkpoint a stopped run leaves to resume from (for error messages)."""
         if self._last_saved is None:
@@ -536,18 +526,14 @@ class Trainer:
             while int(progress.rounds) < self.total_rounds:
                 done = int(progress.rounds)
                 n = min(self.rounds_per_eval, self.total_rounds - done)
-                compiled_before = self.compile_s
-                run_rounds = self._rounds_executable(states, progress, n)
-                if self.compile_s > compiled_before:
-                    log.write(
-                        "event",
-                        int(progress.env_steps),
-                        event="compiled",
-                        rounds=n,
-                        compile_s=self.compile_s - compiled_before,
-                    )
+                if n not in self._executables:
+                    t0 = time.time()
+                    self._executables[n] = p.run_rounds.lower(states, progress, n).compile()
+                    seconds = time.time() - t0
+                    self.compile_s += seconds
+                    log.write("event", int(progress.env_steps), event="compiled", rounds=n, compile_s=seconds)
                 t0 = time.time()
-                states, progress, metrics = run_rounds(states, progress)
+                states, progress, metrics = self._executables[n](states, progress)
                 vlm_out = metrics.pop("vlm_out", None)
                 health = jax.device_get(metrics.pop("health"))
                 _check_health(health, c.seeds, self._kept())
