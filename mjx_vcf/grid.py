@@ -30,7 +30,10 @@ import json
 import os
 import platform
 import shutil
+import signal
+import subprocess
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Iterable, Mapping, Sequence
@@ -741,8 +744,6 @@ def _run_parallel(
     Each worker is ``mjx-vcf grid SPEC --only method=M,env=E`` and resumes / records exactly as a
     sequential run does; its output goes to ``<cell>/grid_worker.log``. Workers do not preallocate
     GPU memory (XLA_PYTHON_CLIENT_PREALLOCATE=false unless the caller set a memory policy)."""
-    import subprocess
-
     env = dict(os.environ)
     if "XLA_PYTHON_CLIENT_MEM_FRACTION" not in env:
         env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
@@ -751,6 +752,58 @@ def _run_parallel(
         if not c.runnable or statuses[c.index].status == "done":
             print(f"[grid] {_status_line(i, len(chosen), c, statuses[c.index])} -> skipped", flush=True)
     running: dict[int, tuple[Cell, Any, Any, float]] = {}
+    # A SIGTERM (a job's `timeout`, a scheduler) must not orphan the workers: orphans keep training
+    # and would race a relaunched grid for the same run directories. Turn it into an exception so
+    # the `finally` below stops them; each resumes from its last checkpoint on the next launch.
+    # (Signal handlers can only be installed from the main thread.)
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
+    try:
+        failed = _drive_workers(chosen, statuses, queue, running, out_dir, jobs, worker_args, stop_after, env)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
+        stop_workers([proc for _, proc, _, _ in running.values()])
+    return failed
+
+
+class GridTerminated(Exception):
+    """The grid process received SIGTERM."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise GridTerminated(f"signal {signum}")
+
+
+def stop_workers(procs: Sequence[Any], grace_s: float = 10.0) -> None:
+    """SIGTERM every still-running worker, wait up to ``grace_s`` for all, then SIGKILL the rest."""
+    live = [p for p in procs if p.poll() is None]
+    for p in live:
+        p.terminate()
+    deadline = time.time() + grace_s
+    for p in live:
+        try:
+            p.wait(timeout=max(0.0, deadline - time.time()))
+        except subprocess.TimeoutExpired:  # it ignored SIGTERM
+            p.kill()
+            p.wait()
+    if live:
+        print(f"[grid] stopped {len(live)} running worker(s); they resume from their checkpoints", flush=True)
+
+
+def _drive_workers(
+    chosen: Sequence[Cell],
+    statuses: Mapping[int, CellStatus],
+    queue: list[tuple[int, Cell]],
+    running: dict[int, tuple[Cell, Any, Any, float]],
+    out_dir: str,
+    jobs: int,
+    worker_args: Sequence[str],
+    stop_after: float | None,
+    env: dict[str, str],
+) -> int:
+    """The worker loop of :func:`_run_parallel`; ``running`` is shared so the caller can stop
+    whatever is still running when this loop is interrupted."""
     t_start, failed = time.time(), 0
     while queue or running:
         while queue and len(running) < jobs:

@@ -139,6 +139,43 @@ def test_parallel_workers_reproduce_the_sequential_grid(tiny_grid, tmp_path, cap
     assert "--jobs must be >= 1, got 0" in capsys.readouterr().err
 
 
+def test_sigterm_stops_the_workers_and_a_relaunch_resumes(tiny_grid, tmp_path):
+    """A `timeout` around `grid --jobs` must not orphan its workers (an orphan keeps training and
+    races the next launch for its run directory): SIGTERM stops every worker before the grid
+    exits, and a relaunch finishes the cells with the sequential run's numbers."""
+    import re
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    spec, out = tiny_grid
+    par = str(tmp_path / "par")
+    cmd = [sys.executable, "-m", "mjx_vcf.cli", "grid", spec, "--out", par, "--jobs", "2", "--no-report"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    pids: list[int] = []
+    lines: list[str] = []
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        lines.append(line)
+        pids += [int(m) for m in re.findall(r"-> worker (\d+)", line)]
+        if len(pids) == 2:
+            break
+    assert len(pids) == 2, "".join(lines)
+    time.sleep(1.0)  # both workers are importing / training now
+    proc.send_signal(signal.SIGTERM)
+    rest, _ = proc.communicate(timeout=60)
+    assert proc.returncode != 0
+    assert "stopped 2 running worker(s)" in rest, rest
+    for pid in pids:  # reaped by the grid, not re-parented and still running
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    assert main(["grid", spec, "--out", par, "--jobs", "2", "--no-report", "--quiet"]) == 0
+    for method in ("her", "per"):
+        seq_dir = os.path.join(out, "cells", "FetchReach", method)
+        assert _eval_rows(os.path.join(par, "cells", "FetchReach", method)) == _eval_rows(seq_dir), method
+
+
 def test_final_statistics_match_a_hand_computation(tiny_grid):
     _, out = tiny_grid
     run_dir = os.path.join(out, "cells", "FetchReach", "her")
