@@ -134,16 +134,21 @@ def _mismatches(tree: Any, checksums: dict[str, str] | None) -> list[str]:
     return [k for k in sorted(set(now) | set(checksums)) if now.get(k) != checksums.get(k)]
 
 
-def restore_latest(run_dir: str, abstract_tree: Any) -> tuple[int, Any, dict[str, Any]]:
+def restore_latest(
+    run_dir: str, abstract_tree: Any, max_step: int | None = None
+) -> tuple[int, Any, dict[str, Any]]:
     """(step, tree, meta) of the newest complete, readable checkpoint whose arrays match their
-    checksums; every directory skipped on the way is reported on stderr with the reason."""
+    checksums (and whose step is <= ``max_step``, if given); every directory skipped on the way is
+    reported on stderr with the reason."""
     root = os.path.join(run_dir, CHECKPOINT_DIR)
     for name in sorted(os.listdir(root)) if os.path.isdir(root) else []:
         if faults.ORBAX_TMP_MARKER in name:
             _say(f"ignoring {os.path.join(root, name)}: partial write of an interrupted save (removed)")
-    candidates = steps(run_dir)
+    candidates = [s for s in steps(run_dir) if max_step is None or s <= max_step]
     if not candidates:
-        raise NoCheckpointError(f"no checkpoint in {root}")
+        raise NoCheckpointError(
+            f"no checkpoint in {root}" + (f" at step <= {max_step}" if max_step is not None else "")
+        )
     mngr = _manager(run_dir)
     try:
         for step in reversed(candidates):

@@ -613,6 +613,71 @@ def run_cell(cell: Cell, out_dir: str, *, quiet: bool = False) -> dict[str, Any]
     return record
 
 
+def make_packs(cells: Sequence[Cell], statuses: Mapping[int, CellStatus]) -> list[list[Cell]]:
+    """Group ``cells`` into packs that can share one Program (train.pack_key: same env, physics,
+    env count and schedule), in grid order. Cells that need the host VLM channel, and cells whose
+    last attempt failed (a deterministic failure must only block itself), run alone."""
+    from mjx_vcf.train import pack_key
+
+    packs: dict[str, list[Cell]] = {}
+    alone: list[list[Cell]] = []
+    for c in cells:
+        if c.config.needs_vlm or statuses[c.index].status == "failed":
+            alone.append([c])
+        else:
+            packs.setdefault(pack_key(c.config), []).append(c)
+    return sorted([*packs.values(), *alone], key=lambda p: p[0].index)
+
+
+def run_pack(cells: Sequence[Cell], out_dir: str, *, quiet: bool = False) -> list[dict[str, Any]]:
+    """Train (or resume) ``cells`` as one packed Program (:func:`make_packs`); one invocation record
+    per cell, appended to each cell's grid_runs.json. A single cell is :func:`run_cell`."""
+    from mjx_vcf.train import Trainer
+
+    if len(cells) == 1:
+        return [run_cell(cells[0], out_dir, quiet=quiet)]
+    run_dirs = [os.path.join(out_dir, c.dir) for c in cells]
+    statuses = [cell_status(d, c.config_hash, c.reason) for c, d in zip(cells, run_dirs, strict=True)]
+    # The trainer resumes from the newest round every member has; members without a checkpoint
+    # make the whole pack start afresh (it then drops their logs itself).
+    resume = any(
+        s.status in ("partial", "failed") and has_complete_checkpoint(d)
+        for s, d in zip(statuses, run_dirs, strict=True)
+    )
+    for d in run_dirs:
+        if not resume:
+            _clear_logs(d)
+        os.makedirs(d, exist_ok=True)
+    configs = [
+        dataclasses.replace(c.config, out_dir=d, progress=c.config.progress and not quiet)
+        for c, d in zip(cells, run_dirs, strict=True)
+    ]
+    base: dict[str, Any] = {
+        "started": datetime.datetime.now().isoformat(timespec="seconds"),
+        "action": "resume" if resume else "fresh",
+        "packed_with": [c.id for c in cells],
+        **_machine(),
+    }
+    t0 = time.time()
+    outcome, error = "done", None
+    try:
+        Trainer.packed(configs, run_dirs).run(resume=resume)
+    except Exception as e:  # one broken pack must not cost the rest of a many-hour grid
+        outcome = f"failed: {type(e).__name__}: {e}"
+        error = f"{type(e).__name__}: {e}\n\n{traceback.format_exc()}"
+    records = []
+    for d in run_dirs:
+        record = {**base, "outcome": outcome, "wall_s": time.time() - t0}
+        if error is None and os.path.exists(os.path.join(d, ERROR_FILE)):
+            os.remove(os.path.join(d, ERROR_FILE))
+        elif error is not None:
+            with open(os.path.join(d, ERROR_FILE), "w") as f:
+                f.write(error)
+        _write_json_atomic(os.path.join(d, RUNS_FILE), [*read_runs(d), record])
+        records.append(record)
+    return records
+
+
 def _status_line(i: int, n: int, cell: Cell, status: CellStatus) -> str:
     return (
         f"{i:>3}/{n:<3} {cell.env:<18} {cell.label:<34} {format_steps(cell.horizon):>6} x {len(cell.seeds)} seeds  "
@@ -632,11 +697,15 @@ def run_grid(
     report: bool = True,
     jobs: int = 1,
     worker_args: Sequence[str] = (),
+    pack: bool = False,
 ) -> int:
     """Run every selected cell that is not done; returns the exit status (1 if any cell failed).
 
-    ``jobs > 1`` trains up to that many cells at once, each in its own ``mjx-vcf grid --only``
-    worker process (``worker_args``: the spec path and the options every worker repeats)."""
+    ``pack`` trains the cells that can share a Program (:func:`make_packs`) as one packed run:
+    each env's physics is compiled once for all its methods and stepped as one batch.
+    ``jobs > 1`` trains up to that many cells (or packs) at once, each in its own
+    ``mjx-vcf grid --only`` worker process (``worker_args``: the spec path and the options every
+    worker repeats)."""
     cells = plan(spec)
     chosen = select(cells, only)
     if shard_spec:
@@ -675,20 +744,22 @@ def run_grid(
         flush=True,
     )
     t_start = time.time()
+    for i, c in enumerate(chosen, 1):
+        if not c.runnable or statuses[c.index].status == "done":
+            print(f"[grid] {_status_line(i, len(chosen), c, statuses[c.index])} -> skipped", flush=True)
+    # Units of work: one cell each, or with --pack the cells that share one Program.
+    units = make_packs(todo, statuses) if pack else [[c] for c in todo]
     if jobs > 1:
-        failed = _run_parallel(chosen, statuses, out_dir, jobs, worker_args, stop_after)
+        failed = _run_parallel(units, chosen, statuses, out_dir, jobs, worker_args, stop_after, pack)
         return _finish(out_dir, t_start, failed, report)
+    position = {c.index: i for i, c in enumerate(chosen, 1)}
     spent_s, spent_work, failed = 0.0, 0, 0
     remaining = sum(c.horizon * len(c.seeds) for c in todo)
-    for i, c in enumerate(chosen, 1):
-        status = statuses[c.index]
-        if not c.runnable or status.status == "done":
-            print(f"[grid] {_status_line(i, len(chosen), c, status)} -> skipped", flush=True)
-            continue
+    for unit in units:
         elapsed = time.time() - t_start
         if stop_after is not None and elapsed >= stop_after:
             print(
-                f"[grid] --stop-after {stop_after:.0f}s reached: not starting {c.id} and later cells",
+                f"[grid] --stop-after {stop_after:.0f}s reached: not starting {unit[0].id} and later cells",
                 flush=True,
             )
             break
@@ -697,19 +768,23 @@ def run_grid(
             if spent_work
             else "? (after the first cell)"
         )
-        print(
-            f"[grid] {_status_line(i, len(chosen), c, status)} -> training | elapsed {format_seconds(elapsed)} | eta {eta}",
-            flush=True,
-        )
-        record = run_cell(c, out_dir, quiet=quiet)
-        work = c.horizon * len(c.seeds)
-        spent_s, spent_work, remaining = spent_s + record["wall_s"], spent_work + work, remaining - work
-        if record["outcome"] != "done":
-            failed += 1
-        print(
-            f"[grid] {c.id}: {record['outcome']} ({format_seconds(record['wall_s'])}, {record['action']})",
-            flush=True,
-        )
+        for c in unit:
+            verb = f"training, packed with {len(unit) - 1} more" if len(unit) > 1 else "training"
+            print(
+                f"[grid] {_status_line(position[c.index], len(chosen), c, statuses[c.index])} -> {verb} | "
+                f"elapsed {format_seconds(elapsed)} | eta {eta}",
+                flush=True,
+            )
+        records = run_pack(unit, out_dir, quiet=quiet)
+        work = sum(c.horizon * len(c.seeds) for c in unit)
+        spent_s, spent_work, remaining = spent_s + records[0]["wall_s"], spent_work + work, remaining - work
+        for c, record in zip(unit, records, strict=True):
+            if record["outcome"] != "done":
+                failed += 1
+            print(
+                f"[grid] {c.id}: {record['outcome']} ({format_seconds(record['wall_s'])}, {record['action']})",
+                flush=True,
+            )
     return _finish(out_dir, t_start, failed, report)
 
 
@@ -727,31 +802,34 @@ WORKER_LOG = "grid_worker.log"
 
 
 def _run_parallel(
+    units: Sequence[Sequence[Cell]],
     chosen: Sequence[Cell],
     statuses: Mapping[int, CellStatus],
     out_dir: str,
     jobs: int,
     worker_args: Sequence[str],
     stop_after: float | None,
+    pack: bool,
 ) -> int:
-    """Train the runnable, unfinished cells of ``chosen`` in up to ``jobs`` concurrent worker
-    processes; returns how many failed.
+    """Train ``units`` (cells, or packs of cells) in up to ``jobs`` concurrent worker processes;
+    returns how many cells failed.
 
     Why processes on one accelerator: a cell's program is compiled on one CPU core for minutes and
     then runs launch-bound (small kernels, host round trips of XLA's loops), leaving the GPU idle
-    most of the time; concurrent cells overlap their compiles and fill each other's gaps. (Several
-    accelerators are a different matter: mjx_vcf.distributed splits seeds over a device mesh.)
-    Each worker is ``mjx-vcf grid SPEC --only method=M,env=E`` and resumes / records exactly as a
-    sequential run does; its output goes to ``<cell>/grid_worker.log``. Workers do not preallocate
-    GPU memory (XLA_PYTHON_CLIENT_PREALLOCATE=false unless the caller set a memory policy)."""
+    most of the time; concurrent cells overlap their compiles and fill each other's gaps. Measured
+    limit: 24 workers on a 16-core host spent over 5 minutes just compiling (benchmarks/README.md),
+    so keep ``jobs`` at most the core count and prefer ``--pack``, which compiles each env's
+    physics once. (Several accelerators are a different matter: mjx_vcf.distributed splits seeds
+    over a device mesh.) Each worker is ``mjx-vcf grid SPEC --only method=M,...,env=E [--pack]``
+    and resumes / records exactly as a sequential run does; its output goes to
+    ``<first cell>/grid_worker.log``. Workers do not preallocate GPU memory
+    (XLA_PYTHON_CLIENT_PREALLOCATE=false unless the caller set a memory policy)."""
     env = dict(os.environ)
     if "XLA_PYTHON_CLIENT_MEM_FRACTION" not in env:
         env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-    queue = [(i, c) for i, c in enumerate(chosen, 1) if c.runnable and statuses[c.index].status != "done"]
-    for i, c in enumerate(chosen, 1):
-        if not c.runnable or statuses[c.index].status == "done":
-            print(f"[grid] {_status_line(i, len(chosen), c, statuses[c.index])} -> skipped", flush=True)
-    running: dict[int, tuple[Cell, Any, Any, float]] = {}
+    position = {c.index: i for i, c in enumerate(chosen, 1)}
+    queue = [list(u) for u in units]
+    running: dict[int, tuple[list[Cell], Any, Any, float]] = {}
     # A SIGTERM (a job's `timeout`, a scheduler) must not orphan the workers: orphans keep training
     # and would race a relaunched grid for the same run directories. Turn it into an exception so
     # the `finally` below stops them; each resumes from its last checkpoint on the next launch.
@@ -759,7 +837,9 @@ def _run_parallel(
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
     try:
-        failed = _drive_workers(chosen, statuses, queue, running, out_dir, jobs, worker_args, stop_after, env)
+        failed = _drive_workers(
+            queue, running, position, len(chosen), statuses, out_dir, jobs, worker_args, stop_after, env, pack
+        )
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
@@ -792,15 +872,17 @@ def stop_workers(procs: Sequence[Any], grace_s: float = 10.0) -> None:
 
 
 def _drive_workers(
-    chosen: Sequence[Cell],
+    queue: list[list[Cell]],
+    running: dict[int, tuple[list[Cell], Any, Any, float]],
+    position: Mapping[int, int],
+    n_chosen: int,
     statuses: Mapping[int, CellStatus],
-    queue: list[tuple[int, Cell]],
-    running: dict[int, tuple[Cell, Any, Any, float]],
     out_dir: str,
     jobs: int,
     worker_args: Sequence[str],
     stop_after: float | None,
     env: dict[str, str],
+    pack: bool,
 ) -> int:
     """The worker loop of :func:`_run_parallel`; ``running`` is shared so the caller can stop
     whatever is still running when this loop is interrupted."""
@@ -810,45 +892,51 @@ def _drive_workers(
             if stop_after is not None and time.time() - t_start >= stop_after:
                 print(
                     f"[grid] --stop-after {stop_after:.0f}s reached: not starting "
-                    f"{', '.join(c.id for _, c in queue)}",
+                    f"{', '.join(c.id for unit in queue for c in unit)}",
                     flush=True,
                 )
-                queue = []
+                queue.clear()
                 break
-            i, c = queue.pop(0)
-            run_dir = os.path.join(out_dir, c.dir)
-            os.makedirs(run_dir, exist_ok=True)
-            log = open(os.path.join(run_dir, WORKER_LOG), "a")  # noqa: SIM115 (closed when the worker exits)
+            unit = queue.pop(0)
+            for c in unit:
+                os.makedirs(os.path.join(out_dir, c.dir), exist_ok=True)
+            log_path = os.path.join(out_dir, unit[0].dir, WORKER_LOG)
+            log = open(log_path, "a")  # noqa: SIM115 (closed when the worker exits)
+            only = ",".join([*(f"method={c.method}" for c in unit), f"env={unit[0].env}"])
             cmd = [
                 sys.executable, "-m", "mjx_vcf.cli", "grid", *worker_args, "--out", out_dir,
-                "--only", f"method={c.method},env={c.env}", "--no-report", "--quiet",
+                "--only", only, "--no-report", "--quiet", *(["--pack"] if pack else []),
             ]  # fmt: skip
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
-            running[proc.pid] = (c, proc, log, time.time())
-            print(
-                f"[grid] {_status_line(i, len(chosen), c, statuses[c.index])} -> worker {proc.pid} "
-                f"({len(running)}/{jobs} running, {len(queue)} queued) | elapsed "
-                f"{format_seconds(time.time() - t_start)}",
-                flush=True,
-            )
+            running[proc.pid] = (unit, proc, log, time.time())
+            for c in unit:
+                print(
+                    f"[grid] {_status_line(position[c.index], n_chosen, c, statuses[c.index])} -> worker "
+                    f"{proc.pid} ({len(running)}/{jobs} running, {len(queue)} queued) | elapsed "
+                    f"{format_seconds(time.time() - t_start)}",
+                    flush=True,
+                )
         time.sleep(0.5)
-        for pid, (c, proc, log, t0) in list(running.items()):
+        for pid, (unit, proc, log, t0) in list(running.items()):
             code = proc.poll()
             if code is None:
                 continue
             log.close()
             del running[pid]
-            records = read_runs(os.path.join(out_dir, c.dir))
-            outcome = records[-1]["outcome"] if records else f"failed: worker exited {code} before training"
-            if code != 0 and outcome == "done":
-                outcome = f"failed: worker exited {code}"
-            if outcome != "done":
-                failed += 1
-            print(
-                f"[grid] {c.id}: {outcome} ({format_seconds(time.time() - t0)}, worker {pid}; log "
-                f"{os.path.join(out_dir, c.dir, WORKER_LOG)})",
-                flush=True,
-            )
+            for c in unit:
+                records = read_runs(os.path.join(out_dir, c.dir))
+                outcome = (
+                    records[-1]["outcome"] if records else f"failed: worker exited {code} before training"
+                )
+                if code != 0 and outcome == "done":
+                    outcome = f"failed: worker exited {code}"
+                if outcome != "done":
+                    failed += 1
+                print(
+                    f"[grid] {c.id}: {outcome} ({format_seconds(time.time() - t0)}, worker {pid}; log "
+                    f"{os.path.join(out_dir, unit[0].dir, WORKER_LOG)})",
+                    flush=True,
+                )
     return failed
 
 
@@ -897,6 +985,7 @@ def cmd_grid(args: argparse.Namespace) -> int:
         report=not args.no_report,
         jobs=args.jobs,
         worker_args=worker_args,
+        pack=args.pack,
     )
 
 
@@ -932,6 +1021,12 @@ def add(subparsers: Any) -> None:
         default=1,
         metavar="K",
         help="train up to K cells at once, one worker process each (overlaps compiles; shares the GPU)",
+    )
+    g.add_argument(
+        "--pack",
+        action="store_true",
+        help="train each env's cells as one packed program (physics compiled once, stepped as one batch; "
+        "same numbers as cell-by-cell)",
     )
     g.add_argument("--compile-cache", metavar="DIR", help="persistent XLA compilation cache directory")
     g.add_argument("--quiet", action="store_true", help="no per-chunk trainer progress lines")

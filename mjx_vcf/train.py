@@ -58,49 +58,82 @@ class Progress:
     updates: jax.Array  # () int32, gradient updates per seed so far
 
 
-class Program:
-    """The compiled pieces of a run: env, networks and the jitted round/eval functions."""
+PER_GROUP_FIELDS = frozenset(
+    {
+        "method",
+        "replay_capacity",
+        "seeds",
+        "normalize_obs",
+        "norm_clip",
+        "obs_clip",
+        "sac",
+        "her",
+        "sampler",
+        "localizer",
+        "cf",
+        "vlm",
+        "out_dir",
+        "tensorboard",
+        "progress",
+    }
+)
+"""TrainConfig fields in which the runs of one packed Program may differ (each keeps its own
+learners, replay, sampler and channels); every other field -- the env and its physics, the env
+count, UTD and the schedule -- is shared, because the pack steps one env batch in lockstep."""
 
-    def __init__(self, config: TrainConfig, mesh: distributed.Mesh | None = None):
-        """``mesh``: split the seed axis over these devices (mjx_vcf.distributed; None: one device).
-        ``config.devices`` is resolved into a mesh by Trainer, not here."""
+
+def pack_key(config: TrainConfig) -> str:
+    """Runs with equal keys can share one packed Program (:data:`PER_GROUP_FIELDS` may differ)."""
+    shared = {k: v for k, v in config.to_dict().items() if k not in PER_GROUP_FIELDS}
+    return json.dumps(shared, sort_keys=True)
+
+
+def check_packable(configs: tuple[TrainConfig, ...]) -> None:
+    """Raise ConfigError unless ``configs`` can run as one packed Program."""
+    if not configs:
+        raise ConfigError("a packed program needs at least one run")
+    first = configs[0].to_dict()
+    for c in configs[1:]:
+        other = c.to_dict()
+        differ = sorted(k for k in first if k not in PER_GROUP_FIELDS and first[k] != other[k])
+        if differ:
+            raise ConfigError(
+                f"runs {configs[0].method!r} and {c.method!r} cannot share a packed program: they differ in "
+                f"{', '.join(differ)} (only {', '.join(sorted(PER_GROUP_FIELDS))} may differ)"
+            )
+    host = [c.method for c in configs if c.needs_vlm]
+    if host and len(configs) > 1:
+        raise ConfigError(f"host-VLM runs ({', '.join(host)}) cannot be packed; run them on their own")
+    if len(configs) > 1 and configs[0].devices not in (None, 1):
+        raise ConfigError("a packed program runs on one device; leave devices unset")
+
+
+class Group:
+    """One run's part of a :class:`Program`: its config, seeds, networks and per-seed learning
+    code (acting, SAC/replay updates, the end-of-round insert/localise/counterfactual step).
+
+    A Program of one group is an ordinary run. A packed Program holds several groups -- e.g. the
+    methods of a grid row -- that step ONE env batch together: the physics (the bulk of the program
+    and of its compile time) is traced and compiled once, and each group's learners see exactly
+    the transitions their own policy produced."""
+
+    def __init__(self, config: TrainConfig, env: Any, layout: distributed.SeedLayout):
         self.config = config
-        # The seed axis: the config's seeds plus dummies padding it to a multiple of the mesh size.
-        self.layout = distributed.SeedLayout(tuple(config.seeds), mesh)
-        self.n_seeds = self.layout.size
-        self.env = envs.make(
-            config.env,
-            backend=config.backend,
-            collision=config.collision,
-            solver_iterations=config.solver_iterations,
-            ls_iterations=config.ls_iterations,
-        )
-        if self.env.max_episode_steps != HORIZON:
-            raise ConfigError(f"episode horizon {self.env.max_episode_steps} != {HORIZON}")
-        self.obs_size = self.env.observation_size
-        self.goal_size = self.env.goal_size
-        self.action_size = self.env.action_size
+        self.env = env
+        self.layout = layout
+        self.n_seeds = layout.size
+        self.obs_size = env.observation_size
+        self.goal_size = env.goal_size
+        self.action_size = env.action_size
         self.nets = sac.make_nets(config.sac, self.action_size)
         self.num_envs = config.num_envs
         self.updates_per_step = int(round(config.num_envs * config.utd))
-        self.steps_per_round = config.num_envs * HORIZON
         # Test-only corrupted values (MJX_VCF_FAULT, mjx_vcf.faults); empty: nothing is traced.
         self.faults = faults.FaultPlan.from_env(stride=config.num_envs)
         # VLM work happens on host threads between chunks (mjx_vcf.vlm_channel).
         self.host_vlm = config.needs_vlm
         # Per-step physics snapshots are kept only when something forks from them.
         self.needs_snapshots = config.cf.enabled or self.host_vlm
-        if mesh is not None and self.host_vlm:
-            raise ConfigError("the host VLM channel does not run on a device mesh yet; leave devices unset")
-        # Sharding of each argument / output (no-ops without a mesh). Keys come in replicated: host
-        # arrays may only enter a multi-host program that way, and they are tiny.
-        seeds, rep = "seeds", "replicated"
-        lay = self.layout
-        self.run_rounds = lay.jit(
-            self._run_rounds, (seeds, rep), (seeds, rep, rep), static_argnums=(2,), donate_argnums=(0,)
-        )
-        self.evaluate = lay.jit(self._evaluate, (seeds, rep), rep, static_argnums=(2,))
-        self.init_states = lay.jit(self._init_states, (rep,), (seeds, rep))
 
     # -- state ----------------------------------------------------------------------------------
     def _init_seed(self, key: jax.Array) -> SeedState:
@@ -116,13 +149,15 @@ class Program:
             rng=k_rng,
         )
 
-    def _init_states(self, keys: jax.Array) -> tuple[SeedState, Progress]:
-        states = jax.vmap(self._init_seed)(keys)
-        zero = jnp.int32(0)
-        return states, Progress(env_steps=zero, rounds=zero, updates=zero)
-
     def seed_keys(self) -> jax.Array:
         return jnp.stack([jax.random.PRNGKey(s) for s in self.layout.all_seeds])
+
+    def eval_keys(self, eval_index: int) -> jax.Array:
+        # Evaluation episodes depend only on (seed, evaluation index): a resumed run and an
+        # uninterrupted run evaluate on the same episodes.
+        return jnp.stack(
+            [jax.random.fold_in(jax.random.PRNGKey(s + 1_000_003), eval_index) for s in self.layout.all_seeds]
+        )
 
     # -- policy inputs --------------------------------------------------------------------------
     def _inputs(self, s: SeedState, obs: jax.Array, goal: jax.Array) -> jax.Array:
@@ -139,6 +174,23 @@ class Program:
         policy = sac.policy_action(self.nets, s.sac.actor_params, x, k_pol)
         uniform = jax.random.uniform(k_rand, policy.shape, policy.dtype, -1.0, 1.0)
         return jnp.where(random_phase, uniform, policy)
+
+    def actions(self, states: SeedState, obs: dict, keys: jax.Array, random_phase: jax.Array) -> jax.Array:
+        """``[S, N, A]`` exploration actions of every seed's envs (``keys [S]``)."""
+        return jax.vmap(
+            lambda s, o, k: jax.vmap(self._act, in_axes=(None, 0, 0, None))(
+                s, o, jax.random.split(k, self.num_envs), random_phase
+            )
+        )(states, obs, keys)
+
+    def greedy_actions(self, states: SeedState, obs: dict) -> jax.Array:
+        """``[S, E, A]`` deterministic (evaluation) actions."""
+
+        def one(s: SeedState, o: dict) -> jax.Array:
+            x = self._inputs(s, o["observation"], o["desired_goal"])
+            return sac.policy_action(self.nets, s.sac.actor_params, x, None)
+
+        return jax.vmap(one)(states, obs)
 
     # -- learning -------------------------------------------------------------------------------
     def _update_one(self, s: SeedState, key: jax.Array, env_steps: jax.Array) -> tuple[SeedState, dict]:
@@ -164,7 +216,7 @@ class Program:
         }
         return s.replace(sac=new_sac, replay=replay), metrics
 
-    def _updates(self, states: SeedState, key: jax.Array, env_steps: jax.Array) -> tuple[SeedState, dict]:
+    def updates(self, states: SeedState, key: jax.Array, env_steps: jax.Array) -> tuple[SeedState, dict]:
         """``updates_per_step`` sequential updates of every seed."""
         keys = self.layout.split(key, self.updates_per_step)  # [updates, seeds, 2]
 
@@ -176,8 +228,7 @@ class Program:
             k: (jnp.sum if k == "td_rejected" else jnp.mean)(m, axis=0) for k, m in metrics.items()
         }
 
-    def _metric_zeros(self) -> dict:
-        n = self.n_seeds
+    def metric_zeros(self) -> dict:
         names = (
             "critic_loss",
             "actor_loss",
@@ -190,52 +241,22 @@ class Program:
             "relabelled",
             "td_rejected",
         )
-        return {k: jnp.zeros((n,), jnp.float32) for k in names}
+        return {k: jnp.zeros((self.n_seeds,), jnp.float32) for k in names}
 
-    # -- one episode round ----------------------------------------------------------------------
-    def _round(self, carry: tuple[SeedState, Progress], _: Any) -> tuple[tuple[SeedState, Progress], dict]:
-        c = self.config
-        states, progress = carry
-        n_envs, n_seeds = self.num_envs, self.n_seeds
-
-        def split(s: SeedState):
-            k = jax.random.split(s.rng, 4)
-            return s.replace(rng=k[0]), k[1], k[2], k[3]
-
-        states, k_reset, k_steps, k_upd = jax.vmap(split)(states)
-        reset_keys = jax.vmap(lambda k: jax.random.split(k, n_envs))(k_reset)
-        env_states = jax.vmap(jax.vmap(self.env.reset))(reset_keys)  # [S, N]
-        step_keys = jax.vmap(lambda k: jax.random.split(k, HORIZON))(k_steps).swapaxes(0, 1)  # [T, S]
-        upd_keys = jax.random.split(k_upd[0], HORIZON)  # shared split source; per-seed keys inside
-
-        def step(carry, inputs):
-            states, env_states, env_steps, updates = carry
-            keys_t, upd_key = inputs
-            random_phase = env_steps < c.warmup_steps
-            obs = self.faults.inject("obs", env_states.obs, env_steps + n_envs)
-            actions = jax.vmap(
-                lambda s, o, k: jax.vmap(self._act, in_axes=(None, 0, 0, None))(
-                    s, o, jax.random.split(k, n_envs), random_phase
-                )
-            )(states, obs, keys_t)
-            next_env = jax.vmap(jax.vmap(self.env.step))(env_states, actions)
-            env_steps = env_steps + n_envs
-            learn = (~random_phase) & (progress.rounds > 0)
-            states, metrics = jax.lax.cond(
-                learn,
-                lambda st: self._updates(st, upd_key, env_steps),
-                lambda st: (st, self._metric_zeros()),
-                states,
-            )
-            updates = updates + jnp.where(learn, self.updates_per_step, 0)
-            snap = jax.vmap(jax.vmap(self.env.snapshot))(env_states) if self.needs_snapshots else None
-            record = (obs["observation"], obs["achieved_goal"], actions, snap)
-            return (states, next_env, env_steps, updates), (record, metrics, learn, _nonfinite(obs, metrics))
-
-        (states, final_env, env_steps, updates), (records, metrics, learned, bad) = jax.lax.scan(
-            step, (states, env_states, progress.env_steps, progress.updates), (step_keys, upd_keys)
-        )
-        health = _first_nonfinite(bad, final_env.obs, progress.env_steps, n_envs)
+    # -- end of an episode round ----------------------------------------------------------------
+    def end_round(
+        self,
+        states: SeedState,
+        records: tuple,
+        metrics: dict,
+        learned: jax.Array,
+        bad: dict,
+        final_env: Any,
+        start_env_steps: jax.Array,
+    ) -> tuple[SeedState, dict]:
+        """Turn the round's per-step records (``[T, S, N, ...]``) into stored episodes, run every
+        seed's end of round and reduce the round's metrics to ``[S]``."""
+        health = _first_nonfinite(bad, final_env.obs, start_env_steps, self.num_envs)
         health["td_rejected"] = jnp.sum(metrics.pop("td_rejected"), axis=0)
         obs_t, ag_t, act_t, snap_t = records  # [T, S, N, ...]
 
@@ -250,7 +271,6 @@ class Program:
             desired_goal=final_env.obs["desired_goal"],
             action=episode_major(act_t),
         )
-
         if self.needs_snapshots:
             final_snap = jax.vmap(jax.vmap(self.env.snapshot))(final_env)
             snapshots = jax.tree.map(
@@ -266,11 +286,10 @@ class Program:
         n_learn = jnp.maximum(jnp.sum(learned), 1)
         round_metrics = jax.tree.map(lambda m: jnp.sum(m, axis=0) / n_learn, metrics)  # [S]
         round_metrics["train_success"] = jnp.mean(final_env.info["is_success"], axis=1)
-        round_metrics["learning"] = jnp.broadcast_to(jnp.any(learned), (n_seeds,)).astype(jnp.float32)
+        round_metrics["learning"] = jnp.broadcast_to(jnp.any(learned), (self.n_seeds,)).astype(jnp.float32)
         round_metrics.update(post)
         round_metrics["health"] = health  # popped by the host loop: checked, never averaged
-        progress = Progress(env_steps=env_steps, rounds=progress.rounds + 1, updates=updates)
-        return (states, progress), round_metrics
+        return states, round_metrics
 
     def _finish_round(
         self, s: SeedState, b: buffer.EpisodeBatch, snapshots: Any, success: jax.Array, key: jax.Array
@@ -314,34 +333,195 @@ class Program:
             ) / jnp.maximum(jnp.sum(stored), 1)
         return s.replace(replay=replay, obs_stats=obs_stats, goal_stats=goal_stats), metrics
 
-    def _run_rounds(self, states: SeedState, progress: Progress, n_rounds: int):
-        (states, progress), metrics = jax.lax.scan(self._round, (states, progress), None, length=n_rounds)
-        return states, progress, self.layout.real(metrics, axis=1)  # metrics [n_rounds, S] (real seeds)
+
+class Program:
+    """The compiled pieces of a run (or of a pack of runs): env, groups and the jitted
+    round/eval functions.
+
+    ``Program(config)`` is one run; its states, keys and metrics are those of its one group.
+    ``Program([config, ...])`` is a *pack* (:func:`check_packable`): states, keys and metrics are
+    tuples with one entry per config, and every vector step steps all groups' envs as one batch."""
+
+    def __init__(self, config: TrainConfig | tuple[TrainConfig, ...] | list[TrainConfig], mesh=None):
+        """``mesh``: split the seed axis over these devices (mjx_vcf.distributed; None: one device;
+        single runs only). ``config.devices`` is resolved into a mesh by Trainer, not here."""
+        self.packed = not isinstance(config, TrainConfig)
+        configs = tuple(config) if self.packed else (config,)
+        if self.packed:
+            check_packable(configs)
+            if mesh is not None:
+                raise ConfigError("a packed program runs on one device; leave devices unset")
+        first = configs[0]
+        self.env = envs.make(
+            first.env,
+            backend=first.backend,
+            collision=first.collision,
+            solver_iterations=first.solver_iterations,
+            ls_iterations=first.ls_iterations,
+        )
+        if self.env.max_episode_steps != HORIZON:
+            raise ConfigError(f"episode horizon {self.env.max_episode_steps} != {HORIZON}")
+        # The seed axis of each group: its seeds plus dummies padding it to a multiple of the mesh size.
+        self.groups = tuple(Group(c, self.env, distributed.SeedLayout(tuple(c.seeds), mesh)) for c in configs)
+        g0 = self.groups[0]
+        self.configs = configs
+        self.obs_size, self.goal_size, self.action_size = g0.obs_size, g0.goal_size, g0.action_size
+        self.num_envs = first.num_envs
+        self.updates_per_step = g0.updates_per_step
+        self.steps_per_round = first.num_envs * HORIZON
+        self.warmup_steps = first.warmup_steps
+        self.faults = g0.faults
+        self.host_vlm = g0.host_vlm
+        if mesh is not None and self.host_vlm:
+            raise ConfigError("the host VLM channel does not run on a device mesh yet; leave devices unset")
+        bounds = np.cumsum([0] + [g.n_seeds for g in self.groups])
+        self._bounds = tuple(zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True))
+        if not self.packed:  # a single run's group, as the rest of the code base addresses it
+            self.config, self.layout, self.nets, self.n_seeds = g0.config, g0.layout, g0.nets, g0.n_seeds
+            self.needs_snapshots = g0.needs_snapshots
+            self._inputs = g0._inputs
+        # Sharding of each argument / output (no-ops without a mesh). Keys come in replicated: host
+        # arrays may only enter a multi-host program that way, and they are tiny.
+        seeds, rep = "seeds", "replicated"
+        lay = g0.layout
+        self.run_rounds = lay.jit(
+            self._run_rounds, (seeds, rep), (seeds, rep, rep), static_argnums=(2,), donate_argnums=(0,)
+        )
+        self.evaluate = lay.jit(self._evaluate, (seeds, rep), rep, static_argnums=(2,))
+        self.init_states = lay.jit(self._init_states, (rep,), (seeds, rep))
+
+    # -- one group or a tuple of them -----------------------------------------------------------
+    def _as_groups(self, x: Any) -> tuple:
+        return tuple(x) if self.packed else (x,)
+
+    def _from_groups(self, xs: Any) -> Any:
+        return tuple(xs) if self.packed else xs[0]
+
+    def _join(self, trees: Any) -> Any:
+        """Per-group trees -> one tree along the (joint) seed axis."""
+        if len(trees) == 1:
+            return trees[0]
+        return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *trees)
+
+    def _part(self, tree: Any) -> tuple:
+        """Inverse of :meth:`_join`."""
+        if len(self.groups) == 1:
+            return (tree,)
+        return tuple(jax.tree.map(lambda x, a=a, b=b: x[a:b], tree) for a, b in self._bounds)
+
+    # -- state ----------------------------------------------------------------------------------
+    def _init_states(self, keys: Any) -> tuple[Any, Progress]:
+        states = [jax.vmap(g._init_seed)(k) for g, k in zip(self.groups, self._as_groups(keys), strict=True)]
+        zero = jnp.int32(0)
+        return self._from_groups(states), Progress(env_steps=zero, rounds=zero, updates=zero)
+
+    def seed_keys(self) -> Any:
+        return self._from_groups([g.seed_keys() for g in self.groups])
+
+    def eval_keys(self, eval_index: int) -> Any:
+        return self._from_groups([g.eval_keys(eval_index) for g in self.groups])
+
+    # -- one episode round ----------------------------------------------------------------------
+    def _round(self, carry: tuple[tuple, Progress], _: Any) -> tuple[tuple[tuple, Progress], tuple]:
+        states, progress = carry
+        groups, n_envs = self.groups, self.num_envs
+
+        def split(s: SeedState):
+            k = jax.random.split(s.rng, 4)
+            return s.replace(rng=k[0]), k[1], k[2], k[3]
+
+        parts = [jax.vmap(split)(s) for s in states]
+        states = tuple(p[0] for p in parts)
+        reset_keys = self._join([jax.vmap(lambda k: jax.random.split(k, n_envs))(p[1]) for p in parts])
+        env_states = jax.vmap(jax.vmap(self.env.reset))(reset_keys)  # [S, N] (S: every group's seeds)
+        step_keys = tuple(
+            jax.vmap(lambda k: jax.random.split(k, HORIZON))(p[2]).swapaxes(0, 1) for p in parts
+        )
+        upd_keys = tuple(jax.random.split(p[3][0], HORIZON) for p in parts)  # per-seed keys inside
+
+        def step(carry, inputs):
+            states, env_states, env_steps, updates = carry
+            keys_t, upd_key = inputs
+            random_phase = env_steps < self.warmup_steps
+            obs = self.faults.inject("obs", env_states.obs, env_steps + n_envs)
+            obs_g = self._part(obs)
+            actions_g = [
+                g.actions(s, o, k, random_phase)
+                for g, s, o, k in zip(groups, states, obs_g, keys_t, strict=True)
+            ]
+            next_env = jax.vmap(jax.vmap(self.env.step))(env_states, self._join(actions_g))
+            env_steps = env_steps + n_envs
+            learn = (~random_phase) & (progress.rounds > 0)
+            new_states, metrics = [], []
+            for g, s, k in zip(groups, states, upd_key, strict=True):
+                s, m = jax.lax.cond(
+                    learn,
+                    lambda st, g=g, k=k: g.updates(st, k, env_steps),
+                    lambda st, g=g: (st, g.metric_zeros()),
+                    s,
+                )
+                new_states.append(s)
+                metrics.append(m)
+            updates = updates + jnp.where(learn, self.updates_per_step, 0)
+            env_g = (
+                self._part(env_states) if any(g.needs_snapshots for g in groups) else (None,) * len(groups)
+            )
+            records = tuple(
+                (
+                    o["observation"],
+                    o["achieved_goal"],
+                    a,
+                    jax.vmap(jax.vmap(self.env.snapshot))(e) if g.needs_snapshots else None,
+                )
+                for g, o, a, e in zip(groups, obs_g, actions_g, env_g, strict=True)
+            )
+            bad = tuple(_nonfinite(o, m) for o, m in zip(obs_g, metrics, strict=True))
+            return (tuple(new_states), next_env, env_steps, updates), (records, tuple(metrics), learn, bad)
+
+        (states, final_env, env_steps, updates), (records, metrics, learned, bad) = jax.lax.scan(
+            step, (states, env_states, progress.env_steps, progress.updates), (step_keys, upd_keys)
+        )
+        outs = [
+            g.end_round(s, r, m, learned, b, f, progress.env_steps)
+            for g, s, r, m, b, f in zip(
+                groups, states, records, metrics, bad, self._part(final_env), strict=True
+            )
+        ]
+        progress = Progress(env_steps=env_steps, rounds=progress.rounds + 1, updates=updates)
+        return (tuple(o[0] for o in outs), progress), tuple(o[1] for o in outs)
+
+    def _run_rounds(self, states: Any, progress: Progress, n_rounds: int):
+        carry = (self._as_groups(states), progress)
+        (states, progress), metrics = jax.lax.scan(self._round, carry, None, length=n_rounds)
+        metrics = [g.layout.real(m, axis=1) for g, m in zip(self.groups, metrics, strict=True)]
+        return self._from_groups(states), progress, self._from_groups(metrics)  # metrics [n_rounds, S]
 
     # -- evaluation -----------------------------------------------------------------------------
-    def _evaluate(self, states: SeedState, keys: jax.Array, n_episodes: int) -> tuple[jax.Array, jax.Array]:
-        """(success rate [S], mean return [S]) of the deterministic policy on fresh episodes."""
-
-        def one_seed(s: SeedState, key: jax.Array):
-            env_states = jax.vmap(self.env.reset)(jax.random.split(key, n_episodes))
-
-            def body(es, _):
-                x = self._inputs(s, es.obs["observation"], es.obs["desired_goal"])
-                a = sac.policy_action(self.nets, s.sac.actor_params, x, None)
-                es = jax.vmap(self.env.step)(es, a)
-                return es, es.reward
-
-            es, rewards = jax.lax.scan(body, env_states, None, length=HORIZON)
-            return jnp.mean(es.info["is_success"]), jnp.mean(jnp.sum(rewards, axis=0))
-
-        return self.layout.real(jax.vmap(one_seed)(states, keys))
-
-    def eval_keys(self, eval_index: int) -> jax.Array:
-        # Evaluation episodes depend only on (seed, evaluation index): a resumed run and an
-        # uninterrupted run evaluate on the same episodes.
-        return jnp.stack(
-            [jax.random.fold_in(jax.random.PRNGKey(s + 1_000_003), eval_index) for s in self.layout.all_seeds]
+    def _evaluate(self, states: Any, keys: Any, n_episodes: int) -> Any:
+        """(success rate [S], mean return [S]) of the deterministic policy on fresh episodes (per
+        group, for a pack)."""
+        states = self._as_groups(states)
+        reset_keys = self._join(
+            [jax.vmap(lambda k: jax.random.split(k, n_episodes))(k) for k in self._as_groups(keys)]
         )
+        env_states = jax.vmap(jax.vmap(self.env.reset))(reset_keys)  # [S, E]
+
+        def body(es, _):
+            obs_g = self._part(es.obs)
+            a = self._join(
+                [g.greedy_actions(s, o) for g, s, o in zip(self.groups, states, obs_g, strict=True)]
+            )
+            es = jax.vmap(jax.vmap(self.env.step))(es, a)
+            return es, es.reward
+
+        es, rewards = jax.lax.scan(body, env_states, None, length=HORIZON)
+        success = jnp.mean(es.info["is_success"], axis=-1)
+        returns = jnp.mean(jnp.sum(rewards, axis=0), axis=-1)
+        out = [
+            g.layout.real((sc, rt))
+            for g, sc, rt in zip(self.groups, self._part(success), self._part(returns), strict=True)
+        ]
+        return self._from_groups(out)
 
 
 HEALTH_SOURCES = ("observation", "reward", "critic_loss", "actor_loss", "alpha_loss")
@@ -374,9 +554,10 @@ def _first_nonfinite(bad: dict, final_obs: dict, start: jax.Array, n_envs: int) 
     return {k: jnp.where(jnp.any(b, axis=0), ends[jnp.argmax(b, axis=0)], -1) for k, b in bad.items()}
 
 
-def _check_health(health: dict[str, np.ndarray], seeds: tuple[int, ...], kept: str) -> None:
+def _check_health(health: dict[str, np.ndarray], seeds: tuple[int, ...], kept: str, where: str = "") -> None:
     """Raise TrainingDiverged naming the earliest non-finite source of a chunk (``health``:
-    ``[rounds, S]`` first-step arrays from the training program)."""
+    ``[rounds, S]`` first-step arrays from the training program; ``where`` prefixes the message,
+    e.g. the method of a packed run)."""
     found = []
     for order, source in enumerate(HEALTH_SOURCES):
         first = np.asarray(health[source])
@@ -390,7 +571,7 @@ def _check_health(health: dict[str, np.ndarray], seeds: tuple[int, ...], kept: s
     step, _, source, hit = found[0]
     also = [f"{s} (step {t})" for t, _, s, _ in found[1:]]
     raise TrainingDiverged(
-        f"non-finite {source} at env step {step} (seed{'s' if len(hit) > 1 else ''} "
+        f"{where}non-finite {source} at env step {step} (seed{'s' if len(hit) > 1 else ''} "
         f"{', '.join(map(str, hit))}){'; also non-finite: ' + ', '.join(also) if also else ''}; "
         f"training stopped before saving, {kept}"
     )
@@ -419,20 +600,38 @@ def _last_logged_success(run_dir: str) -> list[float] | None:
 
 
 class Trainer:
-    """Host loop: chunks of rounds, evaluation, logging, checkpoints, resume."""
+    """Host loop: chunks of rounds, evaluation, logging, checkpoints, resume -- of one run, or of a
+    pack of runs (:meth:`packed`) that share one Program, each with its own run directory, logs,
+    checkpoints and summary exactly as if it had run alone."""
 
     def __init__(self, config: TrainConfig, run_dir: str | None = None, mesh: distributed.Mesh | None = None):
         """``mesh`` overrides ``config.devices`` (see mjx_vcf.distributed and docs/distributed.md)."""
-        self.config = config.validate()
-        self.run_dir = run_dir or config.out_dir
+        config = config.validate()
+        mesh = mesh if mesh is not None else distributed.make_mesh(config.devices)
+        self._setup((config,), (run_dir or config.out_dir,), Program(config, mesh))
+
+    @classmethod
+    def packed(
+        cls, configs: list[TrainConfig] | tuple[TrainConfig, ...], run_dirs: list[str] | tuple[str, ...]
+    ):
+        """Train ``configs`` (see :func:`check_packable`) as one packed Program; ``run()`` then
+        returns one summary per run. Each run's checkpoints are those of a single run, so a packed
+        run resumes alone and a lone run resumes inside a pack."""
+        configs = tuple(c.validate() for c in configs)
+        if len(run_dirs) != len(configs) or len(set(run_dirs)) != len(run_dirs):
+            raise ConfigError(f"a pack of {len(configs)} runs needs as many distinct run directories")
+        self = cls.__new__(cls)
+        self._setup(configs, tuple(run_dirs), Program(configs))
+        return self
+
+    def _setup(self, configs: tuple[TrainConfig, ...], run_dirs: tuple[str, ...], program: Program) -> None:
         if jax.process_count() > 1:  # every process would write the same run directory
             raise ConfigError(
                 "Trainer runs on one host; on several, drive Program directly (docs/distributed.md)"
             )
-        self.program = Program(
-            self.config, mesh if mesh is not None else distributed.make_mesh(config.devices)
-        )
-        p = self.program
+        self.configs, self.run_dirs, self.program = configs, run_dirs, program
+        self.config, self.run_dir = configs[0], run_dirs[0]  # a single run's, as callers address them
+        config, p = configs[0], program
         self.rounds_per_eval = max(1, round(config.eval_every / p.steps_per_round))
         self.total_rounds = max(1, math.ceil(config.total_steps / p.steps_per_round))
         evals_per_ckpt = max(1, round(config.checkpoint_every / (self.rounds_per_eval * p.steps_per_round)))
@@ -440,6 +639,7 @@ class Trainer:
         # Compiled ahead of time per chunk length, so chunk times (and SPS) never include compiling.
         self._executables: dict[int, Any] = {}
         self.compile_s = 0.0
+        self._last_saved: int | None = None
 
     def _kept(self) -> str:
         """Which checkpoint a stopped run leaves to resume from (for error messages)."""
@@ -447,82 +647,120 @@ class Trainer:
             return "no checkpoint had been written yet"
         return f"the last good checkpoint (env step {self._last_saved:,}) is kept"
 
-    def _save(self, states: SeedState, progress: Progress, eval_index: int, wall: float) -> None:
-        meta = {
-            "env_steps": int(progress.env_steps),
-            "rounds": int(progress.rounds),
-            "eval_index": eval_index,
-            "wall_s": wall,
-            "config": self.config.to_dict(),
-        }
-        checkpoint.save(
-            self.run_dir,
-            int(progress.rounds),
-            {"states": self.program.layout.real_states(states), "progress": progress},
-            meta,
-            self.config.keep_checkpoints,
-        )
+    def _save(self, states: Any, progress: Progress, eval_index: int, wall: float) -> None:
+        for g, s, run_dir in zip(
+            self.program.groups, self.program._as_groups(states), self.run_dirs, strict=True
+        ):
+            meta = {
+                "env_steps": int(progress.env_steps),
+                "rounds": int(progress.rounds),
+                "eval_index": eval_index,
+                "wall_s": wall,
+                "config": g.config.to_dict(),
+            }
+            checkpoint.save(
+                run_dir,
+                int(progress.rounds),
+                {"states": g.layout.real_states(s), "progress": progress},
+                meta,
+                g.config.keep_checkpoints,
+            )
         self._last_saved = int(progress.env_steps)
 
-    def run(self, resume: bool = False) -> dict[str, Any]:
-        c, p = self.config, self.program
-        os.makedirs(self.run_dir, exist_ok=True)
-        log = RunLogger(self.run_dir, c.seeds, tensorboard=c.tensorboard, progress=c.progress)
+    def _restore(self, states: Any, progress: Progress) -> tuple[Any, Progress, int, float] | None:
+        """(states, progress, eval_index, wall_s) from the newest round that every run of the
+        program has a usable checkpoint of; None (start afresh) if there is none."""
+        p = self.program
+        groups, fresh = p.groups, p._as_groups(states)
+        if not all(checkpoint.steps(d) for d in self.run_dirs):
+            if any(checkpoint.steps(d) for d in self.run_dirs):
+                print(f"[train] not every run of the pack has a checkpoint: starting {', '.join(self.run_dirs)} afresh",
+                      file=sys.stderr, flush=True)  # fmt: skip
+            return None
+        max_step: int | None = None
+        while True:
+            got = []
+            for g, s, d in zip(groups, fresh, self.run_dirs, strict=True):
+                abstract = checkpoint.abstract({"states": g.layout.real_states(s), "progress": progress})
+                try:
+                    got.append(checkpoint.restore_latest(d, abstract, max_step=max_step))
+                except checkpoint.NoCheckpointError as e:  # killed before its first checkpoint completed
+                    print(f"[train] {e}: starting {', '.join(self.run_dirs)} from the beginning",
+                          file=sys.stderr, flush=True)  # fmt: skip
+                    return None
+            rounds = [step for step, _, _ in got]
+            if len(set(rounds)) == 1:
+                break
+            max_step = min(rounds)  # a pack resumes where all its runs can
+        restored = [
+            g.layout.with_real_states(s, tree["states"])
+            for g, s, (_, tree, _) in zip(groups, fresh, got, strict=True)
+        ]
+        _, tree, meta = got[0]
+        return p._from_groups(restored), tree["progress"], meta["eval_index"], meta["wall_s"]
+
+    def _evaluate(self, states: Any, eval_index: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        p = self.program
+        out = p._as_groups(p.evaluate(states, p.eval_keys(eval_index), self.config.eval_episodes))
+        return [(np.asarray(s), np.asarray(r)) for s, r in out]
+
+    def run(self, resume: bool = False) -> dict[str, Any] | list[dict[str, Any]]:
+        """Train to ``total_steps``; the run's summary (a list of them for a pack)."""
+        p = self.program
+        units = list(zip(self.configs, self.run_dirs, strict=True))
+        pack = [c.method for c in self.configs] if p.packed else None
+        for d in self.run_dirs:
+            os.makedirs(d, exist_ok=True)
+        logs = [RunLogger(d, c.seeds, tensorboard=c.tensorboard, progress=c.progress) for c, d in units]
         states, progress = p.init_states(p.seed_keys())
         eval_index, wall_before = 0, 0.0
-        self._last_saved: int | None = None
-        restored = None
-        if resume and checkpoint.steps(self.run_dir):
-            try:
-                restored = checkpoint.restore_latest(
-                    self.run_dir,
-                    checkpoint.abstract({"states": p.layout.real_states(states), "progress": progress}),
-                )
-            except checkpoint.NoCheckpointError as e:  # killed before its first checkpoint completed
-                print(f"[train] {e}: starting {self.run_dir} from the beginning", file=sys.stderr, flush=True)
+        self._last_saved = None
+        restored = self._restore(states, progress) if resume else None
         if restored is not None:
-            step, tree, meta = restored
-            self._last_saved = int(meta["env_steps"])
-            states, progress = p.layout.with_real_states(states, tree["states"]), tree["progress"]
-            eval_index, wall_before = meta["eval_index"], meta["wall_s"]
-            log.truncate_after(int(progress.env_steps))
-            log.write("event", int(progress.env_steps), event="resume", checkpoint_round=step)
+            states, progress, eval_index, wall_before = restored
+            self._last_saved = int(progress.env_steps)
+            step = int(progress.rounds)
+            for log in logs:
+                log.truncate_after(int(progress.env_steps))
+                log.write("event", int(progress.env_steps), event="resume", checkpoint_round=step)
             print(
-                f"[train] resumed {self.run_dir} at round {step} ({int(progress.env_steps):,} env steps/seed)",
+                f"[train] resumed {', '.join(self.run_dirs)} at round {step} "
+                f"({int(progress.env_steps):,} env steps/seed)",
                 flush=True,
             )
         else:
-            if resume:  # nothing to resume from: drop what the interrupted attempt logged
-                log.truncate_after(-1)
-            with open(os.path.join(self.run_dir, "config.json.tmp"), "w") as f:
-                f.write(c.to_json())
-            os.replace(
-                os.path.join(self.run_dir, "config.json.tmp"), os.path.join(self.run_dir, "config.json")
-            )
-            log.write(
-                "event",
-                0,
-                event="start",
-                seeds=list(c.seeds),
-                backend=p.env.config.backend,
-                device=str(jax.devices()[0]),
-                devices=p.layout.n_devices,
-                env=c.env,
-                method=c.method,
-            )
+            for (c, d), log in zip(units, logs, strict=True):
+                if resume:  # nothing to resume from: drop what the interrupted attempt logged
+                    log.truncate_after(-1)
+                with open(os.path.join(d, "config.json.tmp"), "w") as f:
+                    f.write(c.to_json())
+                os.replace(os.path.join(d, "config.json.tmp"), os.path.join(d, "config.json"))
+                start = {"packed_with": pack} if pack else {}
+                log.write(
+                    "event",
+                    0,
+                    event="start",
+                    seeds=list(c.seeds),
+                    backend=p.env.config.backend,
+                    device=str(jax.devices()[0]),
+                    devices=p.groups[0].layout.n_devices,
+                    env=c.env,
+                    method=c.method,
+                    **start,
+                )
         channel = None
         if p.host_vlm:
             from mjx_vcf.vlm_channel import HostVLMChannel
 
             channel = HostVLMChannel(p)
         t_start = time.time()
-        last_success = None
+        last_success: list[np.ndarray] | None = None
         try:
             if eval_index == 0:
-                success, returns = p.evaluate(states, p.eval_keys(0), c.eval_episodes)
-                success, returns = np.asarray(success), np.asarray(returns)
-                log.eval(0, success, returns, wall_before)
-                eval_index, last_success = 1, success
+                results = self._evaluate(states, 0)
+                for log, (success, returns) in zip(logs, results, strict=True):
+                    log.eval(0, success, returns, wall_before)
+                eval_index, last_success = 1, [s for s, _ in results]
             while int(progress.rounds) < self.total_rounds:
                 done = int(progress.rounds)
                 n = min(self.rounds_per_eval, self.total_rounds - done)
@@ -531,74 +769,87 @@ class Trainer:
                     self._executables[n] = p.run_rounds.lower(states, progress, n).compile()
                     seconds = time.time() - t0
                     self.compile_s += seconds
-                    log.write("event", int(progress.env_steps), event="compiled", rounds=n, compile_s=seconds)
+                    for log in logs:
+                        log.write(
+                            "event", int(progress.env_steps), event="compiled", rounds=n, compile_s=seconds
+                        )
                 t0 = time.time()
                 states, progress, metrics = self._executables[n](states, progress)
-                vlm_out = metrics.pop("vlm_out", None)
-                health = jax.device_get(metrics.pop("health"))
-                _check_health(health, c.seeds, self._kept())
-                metrics = jax.device_get(metrics)
+                metrics = list(p._as_groups(metrics))
+                vlm_out = metrics[0].pop("vlm_out", None)
+                healths = [jax.device_get(m.pop("health")) for m in metrics]
+                for (c, _), health in zip(units, healths, strict=True):
+                    _check_health(health, c.seeds, self._kept(), f"{c.method}: " if pack else "")
+                metrics = [jax.device_get(m) for m in metrics]
                 dt = time.time() - t0
                 vlm_metrics: dict[str, float] = {}
                 if channel is not None:
                     channel.collect(vlm_out)
                     states, vlm_metrics = channel.apply(
-                        states, jax.random.fold_in(jax.random.PRNGKey(c.seeds[0]), int(progress.rounds))
+                        states,
+                        jax.random.fold_in(jax.random.PRNGKey(self.config.seeds[0]), int(progress.rounds)),
                     )
                     vlm_metrics.update(channel.as_dict())
                 env_steps = int(progress.env_steps)
-                _check_finite({k: v for k, v in metrics.items()}, env_steps)
-                success, returns = p.evaluate(states, p.eval_keys(eval_index), c.eval_episodes)
-                success, returns = np.asarray(success), np.asarray(returns)
+                for m in metrics:
+                    _check_finite(m, env_steps)
+                results = self._evaluate(states, eval_index)
                 wall = wall_before + time.time() - t_start
-                log.write(
-                    "train",
-                    env_steps,
-                    **{k: np.asarray(v).mean(axis=0) for k, v in metrics.items()},
-                    **vlm_metrics,
-                    chunk_seconds=dt,
-                    sps=n * p.steps_per_round * len(c.seeds) / dt,
-                    updates=int(progress.updates),
-                    td_rejected=np.sum(health["td_rejected"], axis=0),
-                )
-                log.eval(env_steps, success, returns, wall)
+                pack_sps = n * p.steps_per_round * sum(len(c.seeds) for c in self.configs) / dt
+                for (c, _), log, m, (success, returns), health in zip(
+                    units, logs, metrics, results, healths, strict=True
+                ):
+                    sps = n * p.steps_per_round * len(c.seeds) / dt
+                    log.write(
+                        "train",
+                        env_steps,
+                        **{k: np.asarray(v).mean(axis=0) for k, v in m.items()},
+                        **vlm_metrics,
+                        chunk_seconds=dt,
+                        sps=sps,
+                        **({"pack_sps": pack_sps} if pack else {}),
+                        updates=int(progress.updates),
+                        td_rejected=np.sum(health["td_rejected"], axis=0),
+                    )
+                    log.eval(env_steps, success, returns, wall)
+                    log.line(env_steps, self.total_rounds * p.steps_per_round, sps, success,
+                             f"{c.method}" if pack else "")  # fmt: skip
                 eval_index += 1
-                last_success = success
-                log.line(
-                    env_steps,
-                    self.total_rounds * p.steps_per_round,
-                    n * p.steps_per_round * len(c.seeds) / dt,
-                    success,
-                )
+                last_success = [s for s, _ in results]
                 if (
                     int(progress.rounds) % self.rounds_per_ckpt == 0
                     or int(progress.rounds) >= self.total_rounds
                 ):
                     self._save(states, progress, eval_index, wall)
         finally:
-            log.close()
+            for log in logs:
+                log.close()
             if channel is not None:
                 channel.close()
         wall = wall_before + time.time() - t_start
-        plot = plot_learning_curve(self.run_dir, f"{c.env} / {c.method} ({len(c.seeds)} seeds)")
-        summary = {
-            "env": c.env,
-            "method": c.method,
-            "env_steps_per_seed": int(progress.env_steps),
-            "seeds": list(c.seeds),
-            "final_success": [float(v) for v in last_success]
-            if last_success is not None
-            else _last_logged_success(self.run_dir),
-            "wall_s": wall,
-            "compile_s": self.compile_s,
-            "backend": p.env.config.backend,
-            "device": str(jax.devices()[0]),
-            "devices": p.layout.n_devices,
-            "learning_curve": plot,
-        }
-        with open(os.path.join(self.run_dir, "summary.json"), "w") as f:
-            json.dump(summary, f, indent=2)
-        return summary
+        summaries = []
+        for i, (c, d) in enumerate(units):
+            plot = plot_learning_curve(d, f"{c.env} / {c.method} ({len(c.seeds)} seeds)")
+            summary = {
+                "env": c.env,
+                "method": c.method,
+                "env_steps_per_seed": int(progress.env_steps),
+                "seeds": list(c.seeds),
+                "final_success": [float(v) for v in last_success[i]]
+                if last_success is not None
+                else _last_logged_success(d),
+                "wall_s": wall,
+                "compile_s": self.compile_s,
+                "backend": p.env.config.backend,
+                "device": str(jax.devices()[0]),
+                "devices": p.groups[0].layout.n_devices,
+                "learning_curve": plot,
+                **({"packed_with": pack} if pack else {}),
+            }
+            with open(os.path.join(d, "summary.json"), "w") as f:
+                json.dump(summary, f, indent=2)
+            summaries.append(summary)
+        return summaries if pack else summaries[0]
 
 
 def train(config: TrainConfig, run_dir: str | None = None, resume: bool = False) -> dict[str, Any]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 
 import numpy as np
@@ -137,6 +138,29 @@ def test_parallel_workers_reproduce_the_sequential_grid(tiny_grid, tmp_path, cap
     assert "-> worker " not in capsys.readouterr().out
     assert main(["grid", spec, "--out", par, "--jobs", "0"]) != 0
     assert "--jobs must be >= 1, got 0" in capsys.readouterr().err
+
+
+def test_packed_grid_reproduces_the_cell_by_cell_grid(tiny_grid, tmp_path, capsys):
+    """--pack trains each env's runnable cells as one packed program, in this process or in one
+    worker (--jobs): every cell's numbers equal the cell-by-cell grid's, each cell keeps its own
+    run directory and records who it was packed with."""
+    spec, out = tiny_grid
+    for name, extra in (("seq", []), ("par", ["--jobs", "2"])):
+        packed = str(tmp_path / name)
+        assert main(["grid", spec, "--out", packed, "--pack", "--no-report", *extra]) == 0
+        text = capsys.readouterr().out
+        if extra:
+            assert text.count("-> worker ") == 2 and len(set(re.findall(r"-> worker (\d+)", text))) == 1, text
+        else:
+            assert text.count("packed with 1 more") == 2, text
+        for method in ("her", "per"):
+            run_dir = os.path.join(packed, "cells", "FetchReach", method)
+            assert _eval_rows(run_dir) == _eval_rows(os.path.join(out, "cells", "FetchReach", method)), (name, method)
+            runs = json.loads(_read(os.path.join(run_dir, "grid_runs.json")))
+            assert [r["outcome"] for r in runs] == ["done"]
+            assert runs[0]["packed_with"] == ["FetchReach/her", "FetchReach/per"]
+        assert main(["grid", spec, "--out", packed, "--pack", "--no-report", *extra]) == 0
+        assert "-> skipped" in capsys.readouterr().out
 
 
 def test_sigterm_stops_the_workers_and_a_relaunch_resumes(tiny_grid, tmp_path):

@@ -313,3 +313,97 @@ def test_checkpoint_resume_reproduces_the_uninterrupted_run(tiny_run, tmp_path):
     Trainer(TrainConfig.from_dict(saved), part_dir).run(resume=True)
     assert _eval_rows(part_dir) == _eval_rows(full_dir)
     assert _train_rows(part_dir) == _train_rows(full_dir)
+
+
+# -- packed programs: several methods stepping one env batch ----------------------------------------
+
+
+def tiny_method_config(method: str, out_dir: str, dotted: dict | None = None, **overrides) -> TrainConfig:
+    """``tiny_config``'s run settings under another method preset (``dotted``: e.g. cf.* fields)."""
+    base = tiny_config(out_dir)
+    shared = {f: getattr(base, f) for f in ("env", "backend", "total_steps", "num_envs", "warmup_steps",
+                                           "eval_every", "eval_episodes", "checkpoint_every", "replay_capacity",
+                                           "seeds", "out_dir", "tensorboard", "progress")}  # fmt: skip
+    dotted = {"sac.hidden": (32, 32), "sac.batch_size": 32, **(dotted or {})}
+    config = TrainConfig.for_method(method, **shared, **dotted)
+    return dataclasses.replace(config, **overrides)
+
+
+def _cf_rows(run_dir: str) -> list[tuple]:
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        rows = [json.loads(line) for line in f]
+    return [
+        (r["env_steps"], tuple(r["cf_proposals"]), tuple(r["cf_accepted"]))
+        for r in rows
+        if r["kind"] == "train"
+    ]
+
+
+@pytest.fixture(scope="session")
+def packed_runs(tiny_run, tmp_path_factory):
+    """her (the tiny run's config), per with one seed, and oracle-cf (snapshots in one group only),
+    each alone and all three packed."""
+    from mjx_vcf.train import Trainer
+
+    root = tmp_path_factory.mktemp("packed")
+    configs = {
+        "her": tiny_config(str(root / "her")),
+        "per": tiny_method_config("per", str(root / "per"), seeds=(3,)),
+        "oracle-cf": tiny_method_config("oracle-cf", str(root / "oracle-cf"), {"cf.forks_per_round": 2}),
+    }
+    single = {"her": tiny_run[0]}
+    for m in ("per", "oracle-cf"):
+        single[m] = str(root / f"single_{m}")
+        Trainer(configs[m], single[m]).run()
+    dirs = [c.out_dir for c in configs.values()]
+    summaries = Trainer.packed(list(configs.values()), dirs).run()
+    return configs, single, dict(zip(configs, dirs, strict=True)), summaries
+
+
+def test_packed_runs_equal_their_single_runs(packed_runs):
+    configs, single, packed, summaries = packed_runs
+    assert [s["method"] for s in summaries] == list(configs)
+    for m in configs:
+        assert _eval_rows(packed[m]) == _eval_rows(single[m]), m
+        assert _train_rows(packed[m]) == _train_rows(single[m]), m
+        with open(os.path.join(packed[m], "summary.json")) as f:
+            assert json.load(f)["packed_with"] == list(configs)
+    assert len(_eval_rows(packed["per"])[0][1]) == 1  # per's one seed
+    assert _cf_rows(packed["oracle-cf"]) == _cf_rows(single["oracle-cf"])
+
+
+def test_packed_checkpoints_are_single_run_checkpoints(tiny_run, tmp_path):
+    """A pack stopped at 400 steps: one of its runs resumes alone, then the pack resumes from the
+    newest round both runs have (the lone run is already further) -- and every number equals the
+    uninterrupted single runs'."""
+    from mjx_vcf.train import Trainer
+
+    her_dir, per_dir = str(tmp_path / "her"), str(tmp_path / "per")
+    her400, per400 = (
+        tiny_config(her_dir, total_steps=400),
+        tiny_method_config("per", per_dir, total_steps=400),
+    )
+    Trainer.packed([her400, per400], [her_dir, per_dir]).run()
+    Trainer(dataclasses.replace(her400, total_steps=600), her_dir).run(resume=True)
+    assert _eval_rows(her_dir) == _eval_rows(tiny_run[0])
+    her600, per600 = (
+        dataclasses.replace(her400, total_steps=600),
+        dataclasses.replace(per400, total_steps=600),
+    )
+    Trainer.packed([her600, per600], [her_dir, per_dir]).run(resume=True)
+    per_alone = str(tmp_path / "per_alone")
+    Trainer(dataclasses.replace(per600, out_dir=per_alone), per_alone).run()
+    assert _eval_rows(per_dir) == _eval_rows(per_alone)
+    assert _train_rows(per_dir) == _train_rows(per_alone)
+    assert _eval_rows(her_dir) == _eval_rows(tiny_run[0])
+    assert _train_rows(her_dir) == _train_rows(tiny_run[0])
+
+
+def test_unpackable_runs_are_refused_clearly(tmp_path):
+    from mjx_vcf.train import Program, Trainer
+
+    a = tiny_config(str(tmp_path / "a"))
+    with pytest.raises(ConfigError, match="differ in num_envs"):
+        Program([a, dataclasses.replace(a, num_envs=4)])
+    with pytest.raises(ConfigError, match="as many distinct run directories"):
+        Trainer.packed([a, a], [str(tmp_path / "a")] * 2)
