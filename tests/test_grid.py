@@ -155,7 +155,10 @@ def test_packed_grid_reproduces_the_cell_by_cell_grid(tiny_grid, tmp_path, capsy
             assert text.count("packed with 1 more") == 2, text
         for method in ("her", "per"):
             run_dir = os.path.join(packed, "cells", "FetchReach", method)
-            assert _eval_rows(run_dir) == _eval_rows(os.path.join(out, "cells", "FetchReach", method)), (name, method)
+            assert _eval_rows(run_dir) == _eval_rows(os.path.join(out, "cells", "FetchReach", method)), (
+                name,
+                method,
+            )
             runs = json.loads(_read(os.path.join(run_dir, "grid_runs.json")))
             assert [r["outcome"] for r in runs] == ["done"]
             assert runs[0]["packed_with"] == ["FetchReach/her", "FetchReach/per"]
