@@ -41,9 +41,13 @@ for part in ${1//,/ }; do
         --set ls_iterations=10 ;;
     replay)  # issue 4: sum-tree PER vs flashbax, and its share of a training step (3 seeds vmapped)
       job replay 100 250 python3 benchmarks/replay_bench.py --out "$OUT" --seeds 3 ;;
-    grid)  # issue 7: every non-VLM cell, 24 worker processes
+    grid)  # issue 7: every non-VLM cell as three packs (one Program per env), one worker each;
+      # 24 single-cell workers spent the whole call compiling (results/h100_2026-12-14/grid_jobs24_attempt.md)
       job grid 400 540 python3 -m mjx_vcf.cli grid experiments/gpu_session.yaml --out /tmp/runs/gpu_session \
-        --jobs "${GRID_JOBS:-24}" --compile-cache /tmp/jax_cache ;;
+        --pack --jobs "${GRID_JOBS:-3}" --compile-cache /tmp/jax_cache ;;
+    packbench)  # what packing buys on the GPU: three methods alone vs packed (compile + round times)
+      job packbench 200 400 python3 benchmarks/pack_bench.py --env FetchPush --methods her,per,oracle-cf \
+        --num-envs 64 --backend mjx --rounds 2 --out "$OUT" ;;
     sweep)  # issue 2: solver settings' throughput and contact parity at the training batch
       job sweep 150 220 python3 benchmarks/env_bench.py --tasks FetchPush --backend mjx --batches 1536 --steps 10 \
         --solver-sweep 100/50,10/10,4/8 --sweep-batch 1536 --sweep-tasks FetchPush --out "$OUT" ;;

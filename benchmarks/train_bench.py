@@ -29,30 +29,41 @@ from mjx_vcf.config import TrainConfig
 from mjx_vcf.train import HORIZON, Program
 
 
-def time_rounds(config: TrainConfig, rounds: int) -> dict[str, Any]:
+def time_rounds(
+    config: TrainConfig | list[TrainConfig], rounds: int, compile_only: bool = False
+) -> dict[str, Any]:
     """Compile one chunk of one round ahead of time, then run it: round 0 fills the buffer, round 1
     is still in the uniform-random warm-up (physics + acting + insertion, no updates), rounds
     2..rounds+1 learn at the config's UTD. One executable serves all of them: the warm-up/learning
-    switch is a traced ``lax.cond``, so the learning rounds cost no extra compile."""
+    switch is a traced ``lax.cond``, so the learning rounds cost no extra compile. A list of
+    configs is timed as one packed Program (mjx_vcf.train.Program); the evaluation program's
+    compile is timed too (``eval_compile_s``). ``compile_only``: return after compiling."""
     program = Program(config)
+    configs = config if isinstance(config, list) else [config]
     states, progress = program.init_states(program.seed_keys())
     t0 = time.perf_counter()
     run = program.run_rounds.lower(states, progress, 1).compile()
     compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    program.evaluate.lower(states, program.eval_keys(0), configs[0].eval_episodes).compile()
+    eval_compile_s = time.perf_counter() - t0
+    if compile_only:
+        return {"compile_s": compile_s, "eval_compile_s": eval_compile_s}
     times, learning = [], []
     for _ in range(rounds + 2):
         t0 = time.perf_counter()
         states, progress, metrics = run(states, progress)
         jax.block_until_ready(states)
         times.append(time.perf_counter() - t0)
-        learning.append(float(np.asarray(metrics["learning"]).mean()))
+        learning.append(float(np.asarray(program._as_groups(metrics)[0]["learning"]).mean()))
     if learning[1] != 0.0 or min(learning[2:]) != 1.0:
         raise RuntimeError(f"unexpected warm-up/learning pattern over rounds: {learning}")
     phys, learn = times[1], float(np.mean(times[2:]))
     per_round = program.steps_per_round
-    n_seeds = len(config.seeds)
+    n_seeds = sum(len(c.seeds) for c in configs)
     return {
         "compile_s": compile_s,
+        "eval_compile_s": eval_compile_s,
         "first_round_s": times[0],
         "physics_round_s": phys,
         "learning_round_s": learn,
