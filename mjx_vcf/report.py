@@ -128,6 +128,8 @@ class CellResult:
     stats: SeedStats | None = None
     """Final success statistics; only for finished cells."""
     wall_s: float | None = None
+    packed_with: list[str] | None = None
+    """Methods that trained in one packed program with this cell (their wall-clock is shared)."""
     compile_s: float | None = None
     backend: str | None = None
     device: str | None = None
@@ -229,6 +231,7 @@ def load_cell(out_dir: str, cell: Mapping[str, Any]) -> CellResult:
         with open(summary_path) as f:
             summary = json.load(f)
         res.wall_s = summary.get("wall_s")
+        res.packed_with = summary.get("packed_with")
         # Older runs stored their first chunk's time including compilation under another name.
         res.compile_s = summary.get("compile_s", summary.get("first_chunk_s_incl_compile"))
         if len(steps):
@@ -291,6 +294,7 @@ def cell_row(r: CellResult, seeds: Sequence[int]) -> dict[str, Any]:
         {
             "eval_episodes_per_seed": c.get("eval_episodes"),
             "wall_s": r.wall_s,
+            "packed_with": " ".join(r.packed_with) if r.packed_with else None,
             "compile_s": r.compile_s,
             "backend": r.backend,
             "device": r.device,
@@ -832,7 +836,9 @@ def _results_md(
                 " / ".join(f"{v:.2f}" for v in r.final) if r.done else "—",
                 r.cell.get("eval_episodes", "—"),
                 r.machine or "—",
-                _fmt_wall(r.wall_s) + (f" ({r.resumes} resume{'s' * (r.resumes != 1)})" if r.resumes else ""),
+                _fmt_wall(r.wall_s)
+                + (f" ({r.resumes} resume{'s' * (r.resumes != 1)})" if r.resumes else "")
+                + (f" (one program for {len(r.packed_with)} methods)" if r.packed_with else ""),
             ]
         )
     parts += [
