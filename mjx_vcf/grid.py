@@ -584,33 +584,7 @@ def _machine() -> dict[str, Any]:
 
 def run_cell(cell: Cell, out_dir: str, *, quiet: bool = False) -> dict[str, Any]:
     """Train (or resume) one cell; returns the invocation record appended to its grid_runs.json."""
-    from mjx_vcf.train import Trainer
-
-    run_dir = os.path.join(out_dir, cell.dir)
-    status = cell_status(run_dir, cell.config_hash, cell.reason)
-    resume = status.status in ("partial", "failed") and has_complete_checkpoint(run_dir)
-    if not resume:
-        _clear_logs(run_dir)
-    os.makedirs(run_dir, exist_ok=True)
-    config = dataclasses.replace(cell.config, out_dir=run_dir, progress=cell.config.progress and not quiet)
-    record: dict[str, Any] = {
-        "started": datetime.datetime.now().isoformat(timespec="seconds"),
-        "action": "resume" if resume else "fresh",
-        **_machine(),
-    }
-    t0 = time.time()
-    try:
-        Trainer(config, run_dir).run(resume=resume)
-        record["outcome"] = "done"
-        if os.path.exists(os.path.join(run_dir, ERROR_FILE)):
-            os.remove(os.path.join(run_dir, ERROR_FILE))
-    except Exception as e:  # one broken cell must not cost the rest of a many-hour grid
-        record["outcome"] = f"failed: {type(e).__name__}: {e}"
-        with open(os.path.join(run_dir, ERROR_FILE), "w") as f:
-            f.write(f"{type(e).__name__}: {e}\n\n{traceback.format_exc()}")
-    record["wall_s"] = time.time() - t0
-    _write_json_atomic(os.path.join(run_dir, RUNS_FILE), [*read_runs(run_dir), record])
-    return record
+    return run_pack([cell], out_dir, quiet=quiet)[0]
 
 
 def make_packs(cells: Sequence[Cell], statuses: Mapping[int, CellStatus]) -> list[list[Cell]]:
@@ -630,16 +604,14 @@ def make_packs(cells: Sequence[Cell], statuses: Mapping[int, CellStatus]) -> lis
 
 
 def run_pack(cells: Sequence[Cell], out_dir: str, *, quiet: bool = False) -> list[dict[str, Any]]:
-    """Train (or resume) ``cells`` as one packed Program (:func:`make_packs`); one invocation record
-    per cell, appended to each cell's grid_runs.json. A single cell is :func:`run_cell`."""
+    """Train (or resume) ``cells`` -- one cell, or a pack (:func:`make_packs`) as one packed
+    Program; one invocation record per cell, appended to each cell's grid_runs.json."""
     from mjx_vcf.train import Trainer
 
-    if len(cells) == 1:
-        return [run_cell(cells[0], out_dir, quiet=quiet)]
     run_dirs = [os.path.join(out_dir, c.dir) for c in cells]
     statuses = [cell_status(d, c.config_hash, c.reason) for c, d in zip(cells, run_dirs, strict=True)]
-    # The trainer resumes from the newest round every member has; members without a checkpoint
-    # make the whole pack start afresh (it then drops their logs itself).
+    # A pack resumes from the newest round every member has; members without a checkpoint make
+    # the whole pack start afresh (the trainer then drops their logs itself).
     resume = any(
         s.status in ("partial", "failed") and has_complete_checkpoint(d)
         for s, d in zip(statuses, run_dirs, strict=True)
@@ -655,14 +627,15 @@ def run_pack(cells: Sequence[Cell], out_dir: str, *, quiet: bool = False) -> lis
     base: dict[str, Any] = {
         "started": datetime.datetime.now().isoformat(timespec="seconds"),
         "action": "resume" if resume else "fresh",
-        "packed_with": [c.id for c in cells],
+        **({"packed_with": [c.id for c in cells]} if len(cells) > 1 else {}),
         **_machine(),
     }
     t0 = time.time()
     outcome, error = "done", None
     try:
-        Trainer.packed(configs, run_dirs).run(resume=resume)
-    except Exception as e:  # one broken pack must not cost the rest of a many-hour grid
+        trainer = Trainer(configs[0], run_dirs[0]) if len(cells) == 1 else Trainer.packed(configs, run_dirs)
+        trainer.run(resume=resume)
+    except Exception as e:  # one broken cell must not cost the rest of a many-hour grid
         outcome = f"failed: {type(e).__name__}: {e}"
         error = f"{type(e).__name__}: {e}\n\n{traceback.format_exc()}"
     records = []
