@@ -60,4 +60,11 @@ for part in ${1//,/ }; do
 done
 nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT/gpu.txt" 2>/dev/null
 (cd /tmp/runs && tar -cf "$OUT/runs.tar" --exclude=checkpoints --exclude=tb . 2>/dev/null)
+# The compiled programs, for the next call on a fresh machine of the same GPU kind: move the tar
+# here to .devcache/jax_cache.tar and carry ".devcache" (device_env.sh unpacks it). Cache keys
+# include the program, jax version and GPU kind, so it only helps unchanged code on that kind.
+# Kept under 36 MB so it travels beside the wheels in the 64 MiB carry.
+if [ -d /tmp/jax_cache ] && [ "$(du -sm /tmp/jax_cache | cut -f1)" -le 36 ]; then
+  tar -cf "$OUT/jax_cache_$(tr ' ' '_' < "$OUT/gpu.txt" | tr -cd '[:alnum:]_').tar" -C /tmp/jax_cache .
+fi
 ls -la "$OUT"
