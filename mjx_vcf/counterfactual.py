@@ -137,24 +137,50 @@ def select_forks(
     return forks, idx
 
 
-def propose_and_verify(
-    env: Any, rng: jax.Array, forks: verifier.Forks, config: CFConfig
-) -> verifier.VerifyResult:
-    """On-device proposals for ``forks`` and their verification rollouts."""
+@struct.dataclass
+class Candidates:
+    """One seed's verifier input for a round: best-of-P candidates for each selected fork."""
+
+    forks: verifier.Forks  # [K]
+    seqs: jax.Array  # [K, P, H, 4] open-loop actions, or the closed-loop policy's action noise
+    closed_loop: jax.Array  # [K] bool: run the env's scripted controller (plus seqs as noise)
+
+
+def verifies(config: CFConfig) -> bool:
+    """Whether the channel rolls proposals out on device (not the 'goal' channel, not host VLMs)."""
+    return config.on_device and config.channel != "goal"
+
+
+def propose(env: Any, rng: jax.Array, forks: verifier.Forks, config: CFConfig) -> Candidates:
+    """On-device proposals for ``forks`` (the oracle: the scripted controller closed loop; the
+    geometric rules: an open-loop plan), each with its P-1 perturbed siblings."""
     vc = config.verifier
     k_noise, k_pert = jax.random.split(rng)
+    k = forks.goal.shape[0]
     if config.proposer == "oracle":
-        from envs import scripted
-
-        policy = scripted.scripted_policy(env.name)
-        return verifier.verify_policy(env, forks, policy, config.candidates, k_noise, config.perturbation, vc)
+        noise = verifier.policy_noise(k_noise, k, config.candidates, vc.horizon, config.perturbation)
+        return Candidates(forks, noise, jnp.ones((k,), bool))
     if config.proposer == "geometric":
         plan = functools.partial(geometric.geometric_actions, task=env.name, horizon=vc.horizon)
         base = jax.vmap(plan)(forks.observation, forks.goal)
-        return verifier.verify(
-            env, forks, verifier.perturb(base, config.candidates, k_pert, config.perturbation), vc
-        )
+        seqs = verifier.perturb(base, config.candidates, k_pert, config.perturbation)
+        return Candidates(forks, seqs, jnp.zeros((k,), bool))
     raise ValueError(f"proposer {config.proposer!r} does not run on device")
+
+
+def verify_candidates(
+    env: Any, candidates: Candidates, config: verifier.VerifierConfig, closed_loop: bool
+) -> verifier.VerifyResult:
+    """Roll one seed's candidates out; ``closed_loop`` (static): whether any fork may run the
+    scripted controller (False keeps it out of the program)."""
+    if not closed_loop:
+        return verifier.verify(env, candidates.forks, candidates.seqs, config)
+    from envs import scripted
+
+    policy = scripted.scripted_policy(env.name)
+    return verifier.verify_mixed(
+        env, candidates.forks, candidates.seqs, candidates.closed_loop, policy, config
+    )
 
 
 @struct.dataclass
@@ -165,22 +191,47 @@ class ChannelOutput:
     accepted: jax.Array  # () forks whose proposal passed the gate (verifier or teleport)
 
 
+def channel_output(config: CFConfig, forks: verifier.Forks, result: verifier.VerifyResult) -> ChannelOutput:
+    """What a verified round writes: 'verified' writes only accepted rollouts; 'action-unverified'
+    writes the rollout whatever happened (the best accepted candidate where there is one, else
+    candidate 0)."""
+    mask = result.any_accepted if config.channel == "verified" else forks.valid
+    return ChannelOutput(result.episodes, mask, jnp.sum(forks.valid), jnp.sum(result.any_accepted))
+
+
+def channel_candidates(
+    env: Any, rng: jax.Array, rnd: Round, t_fail: jax.Array, config: CFConfig, active: jax.Array
+) -> Candidates:
+    """A verifying channel's candidates for one seed's finished round."""
+    k_sel, k_prop = jax.random.split(rng)
+    forks, _ = select_forks(k_sel, rnd, t_fail, config, active)
+    return propose(env, k_prop, forks, config)
+
+
+def goal_channel(
+    rng: jax.Array, rnd: Round, t_fail: jax.Array, config: CFConfig, active: jax.Array
+) -> ChannelOutput:
+    """The unverified 'goal' channel: a corrective goal relabels the failed episode directly,
+    after the teleport gate only."""
+    k_sel, _ = jax.random.split(rng)
+    forks, idx = select_forks(k_sel, rnd, t_fail, config, active)
+    ag_t = rnd.episodes.achieved_goal[idx, forks.step]
+    cfg = dataclasses.replace(geometric.DEFAULT_CONFIG, reach=config.goal_reach)
+    goal = jax.vmap(lambda a, g: geometric.geometric_goal(a, g, cfg))(ag_t, forks.goal)
+    passes = verifier.teleport_gate(goal, forks.goal, config.verifier.teleport_rho) & forks.valid
+    failed_eps = jax.tree.map(lambda x: x[idx], rnd.episodes)
+    episodes = failed_eps.replace(desired_goal=goal)
+    return ChannelOutput(episodes, passes, jnp.sum(forks.valid), jnp.sum(passes))
+
+
 def on_device_channel(
     env: Any, rng: jax.Array, rnd: Round, t_fail: jax.Array, config: CFConfig, active: jax.Array
 ) -> ChannelOutput:
-    """The configured channel for one seed's finished round (on-device proposers only)."""
-    k_sel, k_prop = jax.random.split(rng)
-    forks, idx = select_forks(k_sel, rnd, t_fail, config, active)
+    """The configured channel for one seed's finished round (on-device proposers only). The
+    trainer runs the same three steps -- candidates, one verifier rollout, output -- with the
+    rollout batched over every seed and every method of a packed program."""
     if config.channel == "goal":
-        ag_t = rnd.episodes.achieved_goal[idx, forks.step]
-        cfg = dataclasses.replace(geometric.DEFAULT_CONFIG, reach=config.goal_reach)
-        goal = jax.vmap(lambda a, g: geometric.geometric_goal(a, g, cfg))(ag_t, forks.goal)
-        passes = verifier.teleport_gate(goal, forks.goal, config.verifier.teleport_rho) & forks.valid
-        failed_eps = jax.tree.map(lambda x: x[idx], rnd.episodes)
-        episodes = failed_eps.replace(desired_goal=goal)
-        return ChannelOutput(episodes, passes, jnp.sum(forks.valid), jnp.sum(passes))
-    result = propose_and_verify(env, k_prop, forks, config)
-    # 'verified' writes only accepted rollouts; 'action-unverified' writes the rollout whatever
-    # happened (the best accepted candidate where there is one, else candidate 0).
-    mask = result.any_accepted if config.channel == "verified" else forks.valid
-    return ChannelOutput(result.episodes, mask, jnp.sum(forks.valid), jnp.sum(result.any_accepted))
+        return goal_channel(rng, rnd, t_fail, config, active)
+    cands = channel_candidates(env, rng, rnd, t_fail, config, active)
+    result = verify_candidates(env, cands, config.verifier, config.proposer == "oracle")
+    return channel_output(config, cands.forks, result)

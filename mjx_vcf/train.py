@@ -13,6 +13,7 @@ checkpoints, and resumes from the newest complete checkpoint.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -106,6 +107,22 @@ def check_packable(configs: tuple[TrainConfig, ...]) -> None:
         raise ConfigError(f"host-VLM runs ({', '.join(host)}) cannot be packed; run them on their own")
     if len(configs) > 1 and configs[0].devices not in (None, 1):
         raise ConfigError("a packed program runs on one device; leave devices unset")
+
+
+def _concat(trees: Any) -> Any:
+    """Trees of equal structure -> one, concatenated along the leading (seed) axis."""
+    trees = list(trees)
+    if len(trees) == 1:
+        return trees[0]
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *trees)
+
+
+def _split(tree: Any, sizes: list[int]) -> tuple:
+    """Inverse of :func:`_concat` for leading-axis ``sizes``."""
+    if len(sizes) == 1:
+        return (tree,)
+    bounds = np.cumsum([0, *sizes]).tolist()
+    return tuple(jax.tree.map(lambda x, a=a, b=b: x[a:b], tree) for a, b in itertools.pairwise(bounds))
 
 
 class Group:
@@ -282,20 +299,58 @@ class Group:
             snapshots = None
         success = final_env.info["is_success"]  # [S, N]
         finish_keys = jax.vmap(lambda s: jax.random.fold_in(s.rng, 1))(states)
-        states, post = jax.vmap(self._finish_round)(states, batch, snapshots, success, finish_keys)
+        states, post, pending = jax.vmap(self._store_round)(states, batch, snapshots, success, finish_keys)
         n_learn = jnp.maximum(jnp.sum(learned), 1)
         round_metrics = jax.tree.map(lambda m: jnp.sum(m, axis=0) / n_learn, metrics)  # [S]
         round_metrics["train_success"] = jnp.mean(final_env.info["is_success"], axis=1)
         round_metrics["learning"] = jnp.broadcast_to(jnp.any(learned), (self.n_seeds,)).astype(jnp.float32)
         round_metrics.update(post)
         round_metrics["health"] = health  # popped by the host loop: checked, never averaged
-        return states, round_metrics
+        return states, round_metrics, pending
 
-    def _finish_round(
-        self, s: SeedState, b: buffer.EpisodeBatch, snapshots: Any, success: jax.Array, key: jax.Array
+    def finish_round(
+        self, states: SeedState, round_metrics: dict, pending: Any, result: Any
     ) -> tuple[SeedState, dict]:
-        """One seed's end of round: store the episodes, localise failures, run the on-device
-        counterfactual channel, update the normalisers."""
+        """Write the verified counterfactuals of a round (``pending``: this group's candidates,
+        ``result``: their rollouts, verified by the Program together with every other group's;
+        both None for a group that does not verify on device)."""
+        if pending is None:
+            return states, round_metrics
+        states, post = jax.vmap(self._write_verified)(states, pending, result)
+        return states, {**round_metrics, **post}
+
+    def _write_channel(
+        self, replay: buffer.ReplayState, out: counterfactual.ChannelOutput
+    ) -> tuple[Any, dict]:
+        replay, cf_slots, _ = buffer.add(replay, out.episodes, out.mask, buffer.SOURCE_COUNTERFACTUAL)
+        replay = sampling.on_insert(replay, cf_slots, self.config.sampler)
+        metrics = {
+            "cf_proposals": out.proposals.astype(jnp.float32),
+            "cf_accepted": out.accepted.astype(jnp.float32),
+            "cf_written": jnp.sum(out.mask).astype(jnp.float32),
+        }
+        return replay, metrics
+
+    def _cf_share(self, replay: buffer.ReplayState) -> dict:
+        if not self.config.cf.enabled:
+            return {}
+        stored = replay.episode_id >= 0
+        share = jnp.sum(stored & (replay.source == buffer.SOURCE_COUNTERFACTUAL)) / jnp.maximum(
+            jnp.sum(stored), 1
+        )
+        return {"cf_buffer_share": share}
+
+    def _write_verified(self, s: SeedState, pending: Any, result: Any) -> tuple[SeedState, dict]:
+        out = counterfactual.channel_output(self.config.cf, pending.forks, result)
+        replay, metrics = self._write_channel(s.replay, out)
+        return s.replace(replay=replay), {**metrics, **self._cf_share(replay)}
+
+    def _store_round(
+        self, s: SeedState, b: buffer.EpisodeBatch, snapshots: Any, success: jax.Array, key: jax.Array
+    ) -> tuple[SeedState, dict, Any]:
+        """One seed's end of round up to the verifier: store the episodes, localise failures,
+        update the normalisers, run the 'goal' channel; a verifying channel returns its candidates
+        (else None) for the Program's one rollout of every group's candidates."""
         c = self.config
         replay, slots, ids = buffer.add(s.replay, b)
         replay = sampling.on_insert(replay, slots, c.sampler)
@@ -309,29 +364,27 @@ class Group:
             replay, applied, _ = buffer.set_localisation(replay, slots, ids, t_fail, score, failed)
             replay = sampling.on_localisation(replay, slots, applied, c.sampler)
             metrics["localised"] = jnp.sum(applied).astype(jnp.float32)
+        pending = None
         if c.cf.on_device:
             active = jnp.mean(success) >= c.cf.min_success
             rnd = counterfactual.Round(
                 episodes=b, snapshots=snapshots, success=success, slots=slots, episode_ids=ids
             )
-            out = counterfactual.on_device_channel(self.env, key, rnd, t_fail, c.cf, active)
-            replay, cf_slots, _ = buffer.add(replay, out.episodes, out.mask, buffer.SOURCE_COUNTERFACTUAL)
-            replay = sampling.on_insert(replay, cf_slots, c.sampler)
-            metrics["cf_proposals"] = out.proposals.astype(jnp.float32)
-            metrics["cf_accepted"] = out.accepted.astype(jnp.float32)
-            metrics["cf_written"] = jnp.sum(out.mask).astype(jnp.float32)
+            if counterfactual.verifies(c.cf):
+                pending = counterfactual.channel_candidates(self.env, key, rnd, t_fail, c.cf, active)
+            else:
+                out = counterfactual.goal_channel(key, rnd, t_fail, c.cf, active)
+                replay, written = self._write_channel(replay, out)
+                metrics.update(written)
         if self.host_vlm:
             from mjx_vcf.vlm_channel import select_for_host
 
             metrics["vlm_out"] = select_for_host(
                 jax.random.fold_in(key, 7), b, snapshots, success, slots, ids, c.vlm.max_per_round
             )
-        if c.cf.enabled:
-            stored = replay.episode_id >= 0
-            metrics["cf_buffer_share"] = jnp.sum(
-                stored & (replay.source == buffer.SOURCE_COUNTERFACTUAL)
-            ) / jnp.maximum(jnp.sum(stored), 1)
-        return s.replace(replay=replay, obs_stats=obs_stats, goal_stats=goal_stats), metrics
+        if pending is None:
+            metrics.update(self._cf_share(replay))
+        return s.replace(replay=replay, obs_stats=obs_stats, goal_stats=goal_stats), metrics, pending
 
 
 class Program:
@@ -374,8 +427,6 @@ class Program:
         self.host_vlm = g0.host_vlm
         if mesh is not None and self.host_vlm:
             raise ConfigError("the host VLM channel does not run on a device mesh yet; leave devices unset")
-        bounds = np.cumsum([0] + [g.n_seeds for g in self.groups])
-        self._bounds = tuple(zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True))
         if not self.packed:  # a single run's group, as the rest of the code base addresses it
             self.config, self.layout, self.nets, self.n_seeds = g0.config, g0.layout, g0.nets, g0.n_seeds
             self.needs_snapshots = g0.needs_snapshots
@@ -399,15 +450,31 @@ class Program:
 
     def _join(self, trees: Any) -> Any:
         """Per-group trees -> one tree along the (joint) seed axis."""
-        if len(trees) == 1:
-            return trees[0]
-        return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *trees)
+        return _concat(trees)
 
     def _part(self, tree: Any) -> tuple:
         """Inverse of :meth:`_join`."""
-        if len(self.groups) == 1:
-            return (tree,)
-        return tuple(jax.tree.map(lambda x, a=a, b=b: x[a:b], tree) for a, b in self._bounds)
+        return _split(tree, [g.n_seeds for g in self.groups])
+
+    def _verify(self, pending: list) -> list:
+        """Every group's verifier candidates rolled out together, one rollout per candidate shape
+        and verifier setting: a pack's oracle and geometric channels share one compiled rollout
+        instead of tracing the physics once each. Per group: its result, or None."""
+        results: list = [None] * len(pending)
+        buckets: dict[Any, list[int]] = {}
+        for i, (g, p) in enumerate(zip(self.groups, pending, strict=True)):
+            if p is not None:
+                buckets.setdefault((p.seqs.shape[1:], g.config.cf.verifier), []).append(i)
+        for (_, vc), members in buckets.items():
+            closed = any(self.groups[i].config.cf.proposer == "oracle" for i in members)
+
+            def one_seed(cand, vc=vc, closed=closed):
+                return counterfactual.verify_candidates(self.env, cand, vc, closed)
+
+            joint = jax.vmap(one_seed)(_concat([pending[i] for i in members]))
+            for i, r in zip(members, _split(joint, [self.groups[i].n_seeds for i in members]), strict=True):
+                results[i] = r
+        return results
 
     # -- state ----------------------------------------------------------------------------------
     def _init_states(self, keys: Any) -> tuple[Any, Progress]:
@@ -487,6 +554,8 @@ class Program:
                 groups, states, records, metrics, bad, self._part(final_env), strict=True
             )
         ]
+        verified = self._verify([o[2] for o in outs])
+        outs = [g.finish_round(o[0], o[1], o[2], r) for g, o, r in zip(groups, outs, verified, strict=True)]
         progress = Progress(env_steps=env_steps, rounds=progress.rounds + 1, updates=updates)
         return (tuple(o[0] for o in outs), progress), tuple(o[1] for o in outs)
 

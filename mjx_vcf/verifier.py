@@ -189,6 +189,43 @@ def fork_states(env: Any, forks: Forks) -> Any:
     return jax.vmap(env.fork)(forks.snapshot, forks.goal, forks.step, forks.observation)
 
 
+def _verify_rollouts(
+    env: Any,
+    forks: Forks,
+    seqs: jax.Array,
+    config: VerifierConfig,
+    policy: Any = None,
+    closed_loop: jax.Array | None = None,
+) -> VerifyResult:
+    """Roll ``seqs [E, P, H, 4]`` out from ``forks``, all E x P candidates in one vmapped program.
+
+    Without ``policy`` the candidates are open-loop action sequences. With one, fork ``e`` runs
+    closed loop where ``closed_loop[e]`` (the policy's action plus ``seqs`` as action noise,
+    clipped to the box) and open loop elsewhere, so candidates of both kinds share one rollout."""
+    e, _, h, _ = seqs.shape
+    start = fork_states(env, forks)
+    if policy is None:
+
+        def actor(obs, t, seq):
+            return seq[t], seq
+
+        def per_fork(s, seq_p, closed):
+            return jax.vmap(lambda q: _rollout(env, s, actor, q, h))(seq_p)
+    else:
+
+        def actor(obs, t, c):
+            pc, seq, closed = c
+            action, pc = policy.act(obs, pc)
+            return jnp.where(closed, jnp.clip(action + seq[t], -1.0, 1.0), seq[t]), (pc, seq, closed)
+
+        def per_fork(s, seq_p, closed):
+            return jax.vmap(lambda q: _rollout(env, s, actor, (policy.init(s.obs), q, closed), h))(seq_p)
+
+    closed = jnp.ones((e,), bool) if closed_loop is None else closed_loop
+    _, actions, obs, ag, rewards, _ = jax.vmap(per_fork)(start, seqs, closed)
+    return _results(forks, start, actions, obs, ag, rewards, config)
+
+
 def verify(
     env: Any, forks: Forks, proposals: jax.Array, config: VerifierConfig = VerifierConfig()
 ) -> VerifyResult:
@@ -197,21 +234,18 @@ def verify(
     All E x P candidates run in one vmapped program. Jit it with ``env`` and ``config`` static
     (e.g. ``jax.jit(functools.partial(verify, env, config=cfg))``).
     """
-    e, p, h, _ = proposals.shape
-    if h != config.horizon:
+    if proposals.shape[2] != config.horizon:
         raise ValueError(
-            f"proposals have {h} steps; pad them to the verifier horizon {config.horizon} (pad_proposals)"
+            f"proposals have {proposals.shape[2]} steps; pad them to the verifier horizon {config.horizon} (pad_proposals)"
         )
-    start = fork_states(env, forks)
+    return _verify_rollouts(env, forks, proposals, config)
 
-    def open_loop(obs, t, seq):
-        return seq[t], seq
 
-    def per_fork(s, seqs):
-        return jax.vmap(lambda q: _rollout(env, s, open_loop, q, h))(seqs)
-
-    _, actions, obs, ag, rewards, _ = jax.vmap(per_fork)(start, proposals)
-    return _results(forks, start, actions, obs, ag, rewards, config)
+def policy_noise(rng: jax.Array, forks: int, candidates: int, horizon: int, scale: float) -> jax.Array:
+    """``[E, P, H, 4]`` Gaussian action noise of std ``scale`` for closed-loop best-of-P, zero for
+    candidate 0 (the noise-free policy)."""
+    noise = scale * jax.random.normal(rng, (forks, candidates, horizon, 4))
+    return noise.at[:, 0].set(0.0)
 
 
 def verify_policy(
@@ -227,22 +261,18 @@ def verify_policy(
     (action, carry)``, e.g. a scripted controller) from every fork, ``candidates`` times, the
     first candidate noise-free and the others with Gaussian action noise of ``noise_scale``
     (best-of-P); the actions taken are recorded in the result."""
-    e = forks.goal.shape[0]
-    h = config.horizon
-    start = fork_states(env, forks)
-    noise = noise_scale * jax.random.normal(rng, (e, candidates, h, 4))
-    noise = noise.at[:, 0].set(0.0)
+    noise = policy_noise(rng, forks.goal.shape[0], candidates, config.horizon, noise_scale)
+    return _verify_rollouts(env, forks, noise, config, policy)
 
-    def actor(obs, t, c):
-        pc, eps = c
-        action, pc = policy.act(obs, pc)
-        return jnp.clip(action + eps[t], -1.0, 1.0), (pc, eps)
 
-    def per_fork(s, eps_p):
-        return jax.vmap(lambda eps: _rollout(env, s, actor, (policy.init(s.obs), eps), h))(eps_p)
-
-    _, actions, obs, ag, rewards, _ = jax.vmap(per_fork)(start, noise)
-    return _results(forks, start, actions, obs, ag, rewards, config)
+def verify_mixed(
+    env: Any, forks: Forks, seqs: jax.Array, closed_loop: jax.Array, policy: Any, config: VerifierConfig
+) -> VerifyResult:
+    """Open-loop and closed-loop candidates in ONE rollout (a packed training program verifies
+    the oracle's and the geometric proposer's candidates together): fork ``e`` runs ``policy``
+    plus ``seqs[e]`` as noise where ``closed_loop[e]``, else ``seqs[e]`` as actions. Each
+    candidate's result equals :func:`verify_policy`'s or :func:`verify`'s for it."""
+    return _verify_rollouts(env, forks, seqs, config, policy, closed_loop)
 
 
 def teleport_gate(proposed_goal: jax.Array, desired_goal: jax.Array, rho: float) -> jax.Array:

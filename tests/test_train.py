@@ -341,8 +341,9 @@ def _cf_rows(run_dir: str) -> list[tuple]:
 
 @pytest.fixture(scope="session")
 def packed_runs(tiny_run, tmp_path_factory):
-    """her (the tiny run's config), per with one seed, and oracle-cf (snapshots in one group only),
-    each alone and all three packed."""
+    """her (the tiny run's config), per with one seed, oracle-cf and geometric-cf (snapshots in two
+    groups only; closed- and open-loop candidates verified in one shared rollout), each alone and
+    all four packed."""
     from mjx_vcf.train import Trainer
 
     root = tmp_path_factory.mktemp("packed")
@@ -350,9 +351,12 @@ def packed_runs(tiny_run, tmp_path_factory):
         "her": tiny_config(str(root / "her")),
         "per": tiny_method_config("per", str(root / "per"), seeds=(3,)),
         "oracle-cf": tiny_method_config("oracle-cf", str(root / "oracle-cf"), {"cf.forks_per_round": 2}),
+        "geometric-cf": tiny_method_config(
+            "geometric-cf", str(root / "geometric-cf"), {"cf.forks_per_round": 2}
+        ),
     }
     single = {"her": tiny_run[0]}
-    for m in ("per", "oracle-cf"):
+    for m in ("per", "oracle-cf", "geometric-cf"):
         single[m] = str(root / f"single_{m}")
         Trainer(configs[m], single[m]).run()
     dirs = [c.out_dir for c in configs.values()]
@@ -369,7 +373,10 @@ def test_packed_runs_equal_their_single_runs(packed_runs):
         with open(os.path.join(packed[m], "summary.json")) as f:
             assert json.load(f)["packed_with"] == list(configs)
     assert len(_eval_rows(packed["per"])[0][1]) == 1  # per's one seed
-    assert _cf_rows(packed["oracle-cf"]) == _cf_rows(single["oracle-cf"])
+    for m in ("oracle-cf", "geometric-cf"):
+        rows = _cf_rows(packed[m])
+        assert rows == _cf_rows(single[m]), m
+        assert sum(sum(r[1]) for r in rows) > 0, f"{m} proposed nothing: the shared rollout went untested"
 
 
 def test_packed_checkpoints_are_single_run_checkpoints(tiny_run, tmp_path):
