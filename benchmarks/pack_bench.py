@@ -16,6 +16,7 @@ import argparse
 import dataclasses
 import os
 import sys
+import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -24,7 +25,17 @@ import jax
 from benchmarks.common import write_result
 from benchmarks.train_bench import time_rounds
 from mjx_vcf.config import TrainConfig
-from mjx_vcf.train import HORIZON
+from mjx_vcf.train import HORIZON, Program
+
+
+def hlo_size(config: TrainConfig | list[TrainConfig]) -> dict:
+    """Trace (not compile) one round of the training program; the size of its HLO text is a
+    machine-independent proxy for what XLA has to compile."""
+    program = Program(config)
+    states, progress = jax.eval_shape(lambda: program._init_states(program.seed_keys()))
+    t0 = time.perf_counter()
+    text = program.run_rounds.lower(states, progress, 1).as_text()
+    return {"hlo_mb": len(text) / 1e6, "trace_s": time.perf_counter() - t0}
 
 
 def _describe(t: dict) -> str:
@@ -44,6 +55,11 @@ def main() -> None:
     ap.add_argument("--backend", default="auto")
     ap.add_argument("--skip-single", action="store_true", help="time only the packed program")
     ap.add_argument("--compile-only", action="store_true", help="time the compiles only (MJX on a CPU)")
+    ap.add_argument(
+        "--trace-only",
+        action="store_true",
+        help="only trace the training programs and report their HLO size (no compile; seconds per program)",
+    )
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args()
@@ -59,6 +75,35 @@ def main() -> None:
         ).validate()
         for m in args.methods.split(",")
     ]  # fmt: skip
+    if args.trace_only:
+        sizes = {c.method: hlo_size(c) for c in ([] if args.skip_single else configs)}
+        for m, t in sizes.items():
+            print(
+                f"[pack-bench] {m:<14} alone: {t['hlo_mb']:.1f} MB of HLO text (traced in {t['trace_s']:.0f} s)",
+                flush=True,
+            )
+        packed = hlo_size(configs)
+        print(
+            f"[pack-bench] packed x{len(configs)}: {packed['hlo_mb']:.1f} MB (traced in {packed['trace_s']:.0f} s)",
+            flush=True,
+        )
+        if sizes:
+            print(
+                f"[pack-bench] one by one: {sum(t['hlo_mb'] for t in sizes.values()):.1f} MB in all",
+                flush=True,
+            )
+        write_result(
+            args.out,
+            f"pack_hlo_{args.env}",
+            {
+                "command": " ".join(sys.argv),
+                "env": args.env,
+                "num_envs": n,
+                "single": sizes,
+                "packed": packed,
+            },
+        )
+        return
     single = {}
     if not args.skip_single:
         for c in configs:

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import re
 import shutil
 
 import numpy as np
@@ -141,35 +140,28 @@ def test_parallel_workers_reproduce_the_sequential_grid(tiny_grid, tmp_path, cap
 
 
 def test_packed_grid_reproduces_the_cell_by_cell_grid(tiny_grid, tmp_path, capsys):
-    """--pack trains each env's runnable cells as one packed program, in this process or in one
-    worker (--jobs): every cell's numbers equal the cell-by-cell grid's, each cell keeps its own
-    run directory and records who it was packed with."""
+    """--pack trains each env's runnable cells as one packed program: every cell's numbers equal
+    the cell-by-cell grid's, each cell keeps its own run directory and records who it was packed
+    with. (A pack in a --jobs worker: the SIGTERM test below.)"""
     spec, out = tiny_grid
-    for name, extra in (("seq", []), ("par", ["--jobs", "2"])):
-        packed = str(tmp_path / name)
-        assert main(["grid", spec, "--out", packed, "--pack", "--no-report", *extra]) == 0
-        text = capsys.readouterr().out
-        if extra:
-            assert text.count("-> worker ") == 2 and len(set(re.findall(r"-> worker (\d+)", text))) == 1, text
-        else:
-            assert text.count("packed with 1 more") == 2, text
-        for method in ("her", "per"):
-            run_dir = os.path.join(packed, "cells", "FetchReach", method)
-            assert _eval_rows(run_dir) == _eval_rows(os.path.join(out, "cells", "FetchReach", method)), (
-                name,
-                method,
-            )
-            runs = json.loads(_read(os.path.join(run_dir, "grid_runs.json")))
-            assert [r["outcome"] for r in runs] == ["done"]
-            assert runs[0]["packed_with"] == ["FetchReach/her", "FetchReach/per"]
-        assert main(["grid", spec, "--out", packed, "--pack", "--no-report", *extra]) == 0
-        assert "-> skipped" in capsys.readouterr().out
+    packed = str(tmp_path / "packed")
+    assert main(["grid", spec, "--out", packed, "--pack", "--no-report"]) == 0
+    assert capsys.readouterr().out.count("packed with 1 more") == 2
+    for method in ("her", "per"):
+        run_dir = os.path.join(packed, "cells", "FetchReach", method)
+        assert _eval_rows(run_dir) == _eval_rows(os.path.join(out, "cells", "FetchReach", method)), method
+        runs = json.loads(_read(os.path.join(run_dir, "grid_runs.json")))
+        assert [r["outcome"] for r in runs] == ["done"]
+        assert runs[0]["packed_with"] == ["FetchReach/her", "FetchReach/per"]
+    assert main(["grid", spec, "--out", packed, "--pack", "--no-report"]) == 0
+    assert "-> skipped" in capsys.readouterr().out
 
 
 def test_sigterm_stops_the_workers_and_a_relaunch_resumes(tiny_grid, tmp_path):
     """A `timeout` around `grid --jobs` must not orphan its workers (an orphan keeps training and
     races the next launch for its run directory): SIGTERM stops every worker before the grid
-    exits, and a relaunch finishes the cells with the sequential run's numbers."""
+    exits, and a relaunch finishes the cells with the sequential run's numbers -- the first
+    launch with one worker per cell, the relaunch with both cells packed in one worker."""
     import re
     import signal
     import subprocess
@@ -197,10 +189,14 @@ def test_sigterm_stops_the_workers_and_a_relaunch_resumes(tiny_grid, tmp_path):
     for pid in pids:  # reaped by the grid, not re-parented and still running
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
-    assert main(["grid", spec, "--out", par, "--jobs", "2", "--no-report", "--quiet"]) == 0
+    assert main(["grid", spec, "--out", par, "--jobs", "2", "--pack", "--no-report", "--quiet"]) == 0
     for method in ("her", "per"):
         seq_dir = os.path.join(out, "cells", "FetchReach", method)
-        assert _eval_rows(os.path.join(par, "cells", "FetchReach", method)) == _eval_rows(seq_dir), method
+        run_dir = os.path.join(par, "cells", "FetchReach", method)
+        assert _eval_rows(run_dir) == _eval_rows(seq_dir), method
+        runs = json.loads(_read(os.path.join(run_dir, "grid_runs.json")))
+        assert runs[-1]["outcome"] == "done"
+        assert runs[-1]["packed_with"] == ["FetchReach/her", "FetchReach/per"]
 
 
 def test_final_statistics_match_a_hand_computation(tiny_grid):

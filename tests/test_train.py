@@ -341,22 +341,21 @@ def _cf_rows(run_dir: str) -> list[tuple]:
 
 @pytest.fixture(scope="session")
 def packed_runs(tiny_run, tmp_path_factory):
-    """her (the tiny run's config), per with one seed, oracle-cf and geometric-cf (snapshots in two
-    groups only; closed- and open-loop candidates verified in one shared rollout), each alone and
-    all four packed."""
+    """her (the tiny run's config), oracle-cf and geometric-cf (snapshots in two groups only;
+    closed- and open-loop candidates verified in one shared rollout), each alone and all three
+    packed. (A PER run with another seed count is packed in the checkpoint test below.)"""
     from mjx_vcf.train import Trainer
 
     root = tmp_path_factory.mktemp("packed")
     configs = {
         "her": tiny_config(str(root / "her")),
-        "per": tiny_method_config("per", str(root / "per"), seeds=(3,)),
         "oracle-cf": tiny_method_config("oracle-cf", str(root / "oracle-cf"), {"cf.forks_per_round": 2}),
         "geometric-cf": tiny_method_config(
             "geometric-cf", str(root / "geometric-cf"), {"cf.forks_per_round": 2}
         ),
     }
     single = {"her": tiny_run[0]}
-    for m in ("per", "oracle-cf", "geometric-cf"):
+    for m in ("oracle-cf", "geometric-cf"):
         single[m] = str(root / f"single_{m}")
         Trainer(configs[m], single[m]).run()
     dirs = [c.out_dir for c in configs.values()]
@@ -372,7 +371,6 @@ def test_packed_runs_equal_their_single_runs(packed_runs):
         assert _train_rows(packed[m]) == _train_rows(single[m]), m
         with open(os.path.join(packed[m], "summary.json")) as f:
             assert json.load(f)["packed_with"] == list(configs)
-    assert len(_eval_rows(packed["per"])[0][1]) == 1  # per's one seed
     for m in ("oracle-cf", "geometric-cf"):
         rows = _cf_rows(packed[m])
         assert rows == _cf_rows(single[m]), m
@@ -388,7 +386,7 @@ def test_packed_checkpoints_are_single_run_checkpoints(tiny_run, tmp_path):
     her_dir, per_dir = str(tmp_path / "her"), str(tmp_path / "per")
     her400, per400 = (
         tiny_config(her_dir, total_steps=400),
-        tiny_method_config("per", per_dir, total_steps=400),
+        tiny_method_config("per", per_dir, total_steps=400, seeds=(3,)),  # another seed count
     )
     Trainer.packed([her400, per400], [her_dir, per_dir]).run()
     Trainer(dataclasses.replace(her400, total_steps=600), her_dir).run(resume=True)
@@ -400,7 +398,7 @@ def test_packed_checkpoints_are_single_run_checkpoints(tiny_run, tmp_path):
     Trainer.packed([her600, per600], [her_dir, per_dir]).run(resume=True)
     per_alone = str(tmp_path / "per_alone")
     Trainer(dataclasses.replace(per600, out_dir=per_alone), per_alone).run()
-    assert _eval_rows(per_dir) == _eval_rows(per_alone)
+    assert _eval_rows(per_dir) == _eval_rows(per_alone) and len(_eval_rows(per_dir)[0][1]) == 1
     assert _train_rows(per_dir) == _train_rows(per_alone)
     assert _eval_rows(her_dir) == _eval_rows(tiny_run[0])
     assert _train_rows(her_dir) == _train_rows(tiny_run[0])
