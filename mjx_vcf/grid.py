@@ -638,17 +638,15 @@ def run_pack(cells: Sequence[Cell], out_dir: str, *, quiet: bool = False) -> lis
     except Exception as e:  # one broken cell must not cost the rest of a many-hour grid
         outcome = f"failed: {type(e).__name__}: {e}"
         error = f"{type(e).__name__}: {e}\n\n{traceback.format_exc()}"
-    records = []
+    record = {**base, "outcome": outcome, "wall_s": time.time() - t0}
     for d in run_dirs:
-        record = {**base, "outcome": outcome, "wall_s": time.time() - t0}
         if error is None and os.path.exists(os.path.join(d, ERROR_FILE)):
             os.remove(os.path.join(d, ERROR_FILE))
         elif error is not None:
             with open(os.path.join(d, ERROR_FILE), "w") as f:
                 f.write(error)
         _write_json_atomic(os.path.join(d, RUNS_FILE), [*read_runs(d), record])
-        records.append(record)
-    return records
+    return [dict(record) for _ in run_dirs]
 
 
 def _status_line(i: int, n: int, cell: Cell, status: CellStatus) -> str:
@@ -790,7 +788,8 @@ def _run_parallel(
     Why processes on one accelerator: a cell's program is compiled on one CPU core for minutes and
     then runs launch-bound (small kernels, host round trips of XLA's loops), leaving the GPU idle
     most of the time; concurrent cells overlap their compiles and fill each other's gaps. Measured
-    limit: 24 workers on a 16-core host spent over 5 minutes just compiling (benchmarks/README.md),
+    limit: 24 workers on a 16-core host spent over 5 minutes just compiling
+    (benchmarks/results/h100_2026-12-14/grid_jobs24_attempt.md),
     so keep ``jobs`` at most the core count and prefer ``--pack``, which compiles each env's
     physics once. (Several accelerators are a different matter: mjx_vcf.distributed splits seeds
     over a device mesh.) Each worker is ``mjx-vcf grid SPEC --only method=M,...,env=E [--pack]``

@@ -83,20 +83,24 @@ learners, replay, sampler and channels); every other field -- the env and its ph
 count, UTD and the schedule -- is shared, because the pack steps one env batch in lockstep."""
 
 
+def _shared_fields(config: TrainConfig) -> dict[str, Any]:
+    """The fields every run of a pack must agree on (all but :data:`PER_GROUP_FIELDS`)."""
+    return {k: v for k, v in config.to_dict().items() if k not in PER_GROUP_FIELDS}
+
+
 def pack_key(config: TrainConfig) -> str:
     """Runs with equal keys can share one packed Program (:data:`PER_GROUP_FIELDS` may differ)."""
-    shared = {k: v for k, v in config.to_dict().items() if k not in PER_GROUP_FIELDS}
-    return json.dumps(shared, sort_keys=True)
+    return json.dumps(_shared_fields(config), sort_keys=True)
 
 
 def check_packable(configs: tuple[TrainConfig, ...]) -> None:
     """Raise ConfigError unless ``configs`` can run as one packed Program."""
     if not configs:
         raise ConfigError("a packed program needs at least one run")
-    first = configs[0].to_dict()
+    first = _shared_fields(configs[0])
     for c in configs[1:]:
-        other = c.to_dict()
-        differ = sorted(k for k in first if k not in PER_GROUP_FIELDS and first[k] != other[k])
+        other = _shared_fields(c)
+        differ = sorted(k for k in first if first[k] != other[k])
         if differ:
             raise ConfigError(
                 f"runs {configs[0].method!r} and {c.method!r} cannot share a packed program: they differ in "
@@ -270,9 +274,10 @@ class Group:
         bad: dict,
         final_env: Any,
         start_env_steps: jax.Array,
-    ) -> tuple[SeedState, dict]:
+    ) -> tuple[SeedState, dict, Any]:
         """Turn the round's per-step records (``[T, S, N, ...]``) into stored episodes, run every
-        seed's end of round and reduce the round's metrics to ``[S]``."""
+        seed's end of round up to the verifier and reduce the round's metrics to ``[S]``; returns
+        (states, metrics, verifier candidates or None) for :meth:`finish_round`."""
         health = _first_nonfinite(bad, final_env.obs, start_env_steps, self.num_envs)
         health["td_rejected"] = jnp.sum(metrics.pop("td_rejected"), axis=0)
         obs_t, ag_t, act_t, snap_t = records  # [T, S, N, ...]
@@ -417,7 +422,6 @@ class Program:
         # The seed axis of each group: its seeds plus dummies padding it to a multiple of the mesh size.
         self.groups = tuple(Group(c, self.env, distributed.SeedLayout(tuple(c.seeds), mesh)) for c in configs)
         g0 = self.groups[0]
-        self.configs = configs
         self.obs_size, self.goal_size, self.action_size = g0.obs_size, g0.goal_size, g0.action_size
         self.num_envs = first.num_envs
         self.updates_per_step = g0.updates_per_step
@@ -448,12 +452,8 @@ class Program:
     def _from_groups(self, xs: Any) -> Any:
         return tuple(xs) if self.packed else xs[0]
 
-    def _join(self, trees: Any) -> Any:
-        """Per-group trees -> one tree along the (joint) seed axis."""
-        return _concat(trees)
-
     def _part(self, tree: Any) -> tuple:
-        """Inverse of :meth:`_join`."""
+        """A tree along the joint seed axis -> one per group (inverse of :func:`_concat`)."""
         return _split(tree, [g.n_seeds for g in self.groups])
 
     def _verify(self, pending: list) -> list:
@@ -499,7 +499,7 @@ class Program:
 
         parts = [jax.vmap(split)(s) for s in states]
         states = tuple(p[0] for p in parts)
-        reset_keys = self._join([jax.vmap(lambda k: jax.random.split(k, n_envs))(p[1]) for p in parts])
+        reset_keys = _concat([jax.vmap(lambda k: jax.random.split(k, n_envs))(p[1]) for p in parts])
         env_states = jax.vmap(jax.vmap(self.env.reset))(reset_keys)  # [S, N] (S: every group's seeds)
         step_keys = tuple(
             jax.vmap(lambda k: jax.random.split(k, HORIZON))(p[2]).swapaxes(0, 1) for p in parts
@@ -516,7 +516,7 @@ class Program:
                 g.actions(s, o, k, random_phase)
                 for g, s, o, k in zip(groups, states, obs_g, keys_t, strict=True)
             ]
-            next_env = jax.vmap(jax.vmap(self.env.step))(env_states, self._join(actions_g))
+            next_env = jax.vmap(jax.vmap(self.env.step))(env_states, _concat(actions_g))
             env_steps = env_steps + n_envs
             learn = (~random_phase) & (progress.rounds > 0)
             new_states, metrics = [], []
@@ -570,16 +570,14 @@ class Program:
         """(success rate [S], mean return [S]) of the deterministic policy on fresh episodes (per
         group, for a pack)."""
         states = self._as_groups(states)
-        reset_keys = self._join(
+        reset_keys = _concat(
             [jax.vmap(lambda k: jax.random.split(k, n_episodes))(k) for k in self._as_groups(keys)]
         )
         env_states = jax.vmap(jax.vmap(self.env.reset))(reset_keys)  # [S, E]
 
         def body(es, _):
             obs_g = self._part(es.obs)
-            a = self._join(
-                [g.greedy_actions(s, o) for g, s, o in zip(self.groups, states, obs_g, strict=True)]
-            )
+            a = _concat([g.greedy_actions(s, o) for g, s, o in zip(self.groups, states, obs_g, strict=True)])
             es = jax.vmap(jax.vmap(self.env.step))(es, a)
             return es, es.reward
 
@@ -746,13 +744,15 @@ class Trainer:
                 print(f"[train] not every run of the pack has a checkpoint: starting {', '.join(self.run_dirs)} afresh",
                       file=sys.stderr, flush=True)  # fmt: skip
             return None
+        got: list[Any] = [None] * len(groups)
         max_step: int | None = None
         while True:
-            got = []
-            for g, s, d in zip(groups, fresh, self.run_dirs, strict=True):
+            for i, (g, s, d) in enumerate(zip(groups, fresh, self.run_dirs, strict=True)):
+                if got[i] is not None and got[i][0] == max_step:
+                    continue  # already restored at the round the pack resumes from
                 abstract = checkpoint.abstract({"states": g.layout.real_states(s), "progress": progress})
                 try:
-                    got.append(checkpoint.restore_latest(d, abstract, max_step=max_step))
+                    got[i] = checkpoint.restore_latest(d, abstract, max_step=max_step)
                 except checkpoint.NoCheckpointError as e:  # killed before its first checkpoint completed
                     print(f"[train] {e}: starting {', '.join(self.run_dirs)} from the beginning",
                           file=sys.stderr, flush=True)  # fmt: skip

@@ -330,11 +330,11 @@ def tiny_method_config(method: str, out_dir: str, dotted: dict | None = None, **
 
 
 def _cf_rows(run_dir: str) -> list[tuple]:
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        rows = [json.loads(line) for line in f]
+    from mjx_vcf.runlog import metrics_rows
+
     return [
         (r["env_steps"], tuple(r["cf_proposals"]), tuple(r["cf_accepted"]))
-        for r in rows
+        for r in metrics_rows(run_dir)
         if r["kind"] == "train"
     ]
 
