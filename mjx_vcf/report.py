@@ -165,8 +165,16 @@ class CellResult:
         if self.status == "not-run-needs-VLM":
             return self.detail
         if self.status == "partial":
-            at = f" at {self.final_steps:,} steps" if self.final_steps else ""
-            return f"partial (interrupted{at}; rerun the grid to resume)"
+            if not self.final_steps:
+                return "partial (interrupted before its first evaluation; rerun the grid to resume)"
+            # The newest evaluation is worth seeing (how far it got, where it was heading), but it is
+            # not the cell's result: it never enters the tables, averages or Figure 1.
+            latest = seed_stats(self.final)
+            seeds = " / ".join(f"{v:.2f}" for v in self.final)
+            return (
+                f"partial (interrupted; latest evaluation at {self.final_steps:,} env steps/seed: "
+                f"{latest.fmt()}, seeds {seeds}; not a final result; rerun the grid to resume)"
+            )
         return f"{self.status}: {self.detail}" if self.detail else self.status
 
 

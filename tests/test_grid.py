@@ -17,6 +17,7 @@ import yaml
 
 from mjx_vcf import grid as grid_mod
 from mjx_vcf import report as report_mod
+from mjx_vcf import runlog
 from mjx_vcf.cli import main
 from mjx_vcf.config import ConfigError
 
@@ -257,6 +258,15 @@ def test_interrupted_cell_resumes_from_its_checkpoint(tiny_grid, tmp_path, capsy
     assert main(["grid", spec, "--out", copy, "--dry-run"]) == 0
     listing = capsys.readouterr().out
     assert "partial" in listing and "done" in listing and "not-run-needs-VLM" in listing
+    # The report names the partial cell's newest evaluation but keeps it out of the results.
+    assert main(["report", copy]) == 0
+    md = _read(os.path.join(copy, "RESULTS.md"))
+    steps, success, _ = runlog.read_evals(run_dir)
+    latest = report_mod.seed_stats([float(v) for v in success[-1]]).fmt()
+    assert f"latest evaluation at {int(steps[-1]):,} env steps/seed: {latest}" in md
+    assert "not a final result" in md
+    partial_row = next(line for line in md.splitlines() if line.startswith("| FetchReach | her |"))
+    assert "partial" in partial_row and latest not in partial_row
     assert main(["grid", spec, "--out", copy, "--quiet", "--no-report", "--only", "method=her"]) == 0
     assert "1 to train" in capsys.readouterr().out
     runs = json.loads(_read(os.path.join(run_dir, "grid_runs.json")))
