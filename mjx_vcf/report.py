@@ -358,7 +358,7 @@ def compare_reference(ref: Mapping[str, Any], results: Sequence[CellResult]) -> 
         return out
     not_done = [c for c in cells if not c.done]
     if not_done:
-        out["statement"] = "not run here: " + ", ".join(
+        out["statement"] = "no final result here: " + ", ".join(
             f"{c.cell['env']} ({c.short_status()})" for c in not_done
         )
         return out
