@@ -1,13 +1,18 @@
 #!/usr/bin/env bash
 # Prepare what a GPU machine of the `device` tool needs beside its image (jax, flax, optax, chex,
 # orbax are there; mujoco, mujoco-mjx, trimesh and the Fetch assets are not). Run here, in the repo
-# root; both folders are git-ignored (.git/info/exclude) and travel with `carry`.
+# root; the folders are git-ignored (.git/info/exclude) and travel with `carry`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 grep -qx '/.whl/' .git/info/exclude || echo '/.whl/' >> .git/info/exclude
 grep -qx '/.devpkgs/' .git/info/exclude || echo '/.devpkgs/' >> .git/info/exclude
 grep -qx '/.devcache/' .git/info/exclude || echo '/.devcache/' >> .git/info/exclude
+grep -qx '/.devruns/' .git/info/exclude || echo '/.devruns/' >> .git/info/exclude
 mkdir -p .devcache
+# The GPU grid's finished cells so far (results/gpu_session, committed): carried as .devruns, the
+# grid on the device skips them instead of training them again (same spec, same config hashes).
+rm -rf .devruns && mkdir -p .devruns
+[ -d results/gpu_session ] && cp -r results/gpu_session .devruns/
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
   --platform manylinux2014_x86_64 --platform manylinux1_x86_64 -d .whl \
@@ -17,4 +22,4 @@ src=$(python3 -c "import importlib.util,os;print(os.path.join(list(importlib.uti
 dst=.devpkgs/gymnasium_robotics/envs/assets
 rm -rf .devpkgs && mkdir -p "$dst/stls"
 cp -r "$src/fetch" "$src/textures" "$dst/" && cp -r "$src/stls/fetch" "$dst/stls/"
-du -sh .whl .devpkgs
+du -sh .whl .devpkgs .devruns

@@ -2,14 +2,17 @@
 # One `device` call = a queue of jobs under one time budget, so a call that finishes its main job
 # early spends the rest on the next owed measurement instead of idling.
 #   here:   bash benchmarks/device_prep.sh
-#   device: carry [".whl", ".devpkgs"], command `BUDGET=570 bash benchmarks/gpu_session.sh push,verifier,replay`
+#   device: carry [".whl", ".devpkgs", ".devruns"], command `BUDGET=570 bash benchmarks/gpu_session.sh push,verifier,replay`
 # (GRID_ONLY=env=FetchPush,env=FetchSlide limits the `grid` part to those cells; GRID_JOBS its workers;
-# GRID_MAX its seconds. On a still-warm machine a repeated `grid` resumes from /tmp/runs' checkpoints.)
+# GRID_MIN / GRID_MAX its seconds. On a still-warm machine a repeated `grid` resumes from /tmp/runs' checkpoints.)
 # A job starts only if at least its minimum time is left, and is cut at the time left. Results land
 # in $OUT (benchmark JSONs) and $OUT/runs.tar (run directories without checkpoints).
 set -u
 source benchmarks/device_env.sh
 mkdir -p "$OUT" /tmp/runs
+# Finished grid cells carried from the repo (device_prep.sh puts results/gpu_session in .devruns):
+# the grid skips them. Only on a fresh machine: a warm one's /tmp/runs has newer checkpoints.
+if [ -d .devruns/gpu_session ] && [ ! -d /tmp/runs/gpu_session ]; then cp -r .devruns/gpu_session /tmp/runs/; fi
 budget=${BUDGET:-570}
 t0=$SECONDS
 left() { echo $((budget - (SECONDS - t0))); }
@@ -45,8 +48,12 @@ for part in ${1//,/ }; do
       job replay 100 250 python3 benchmarks/replay_bench.py --out "$OUT" --seeds 3 ;;
     grid)  # issue 7: every non-VLM cell as three packs (one Program per env), one worker each;
       # 24 single-cell workers spent the whole call compiling (results/h100_2026-12-14/grid_jobs24_attempt.md)
-      job grid 400 "${GRID_MAX:-540}" python3 -m mjx_vcf.cli grid experiments/gpu_session.yaml --out /tmp/runs/gpu_session \
-        --pack --jobs "${GRID_JOBS:-3}" --compile-cache /tmp/jax_cache ${GRID_ONLY:+--only "$GRID_ONLY"} ;;
+      # --time-limit: the packs checkpoint at their last round boundary that fits and exit before
+      # the job's timeout would kill them mid-chunk (a repeated call resumes from there).
+      gmax=${GRID_MAX:-540}; (($(left) < gmax)) && gmax=$(left)
+      job grid "${GRID_MIN:-400}" "$gmax" python3 -m mjx_vcf.cli grid experiments/gpu_session.yaml --out /tmp/runs/gpu_session \
+        --pack --jobs "${GRID_JOBS:-3}" --compile-cache /tmp/jax_cache --time-limit $((gmax - 30)) \
+        ${GRID_ONLY:+--only "$GRID_ONLY"} ;;
     packbench)  # what packing buys on the GPU: three methods alone vs packed (compile + round times)
       job packbench 200 400 python3 benchmarks/pack_bench.py --env FetchPush --methods her,per,oracle-cf \
         --num-envs 64 --backend mjx --rounds 2 --out "$OUT" ;;

@@ -27,6 +27,7 @@ import dataclasses
 import datetime
 import hashlib
 import json
+import math
 import os
 import platform
 import shutil
@@ -603,9 +604,12 @@ def make_packs(cells: Sequence[Cell], statuses: Mapping[int, CellStatus]) -> lis
     return sorted([*packs.values(), *alone], key=lambda p: p[0].index)
 
 
-def run_pack(cells: Sequence[Cell], out_dir: str, *, quiet: bool = False) -> list[dict[str, Any]]:
+def run_pack(
+    cells: Sequence[Cell], out_dir: str, *, quiet: bool = False, deadline: float | None = None
+) -> list[dict[str, Any]]:
     """Train (or resume) ``cells`` -- one cell, or a pack (:func:`make_packs`) as one packed
-    Program; one invocation record per cell, appended to each cell's grid_runs.json."""
+    Program; one invocation record per cell, appended to each cell's grid_runs.json.
+    ``deadline``: see ``Trainer.run`` (the cells then stay partial, outcome ``stopped ...``)."""
     from mjx_vcf.train import Trainer
 
     run_dirs = [os.path.join(out_dir, c.dir) for c in cells]
@@ -634,7 +638,10 @@ def run_pack(cells: Sequence[Cell], out_dir: str, *, quiet: bool = False) -> lis
     outcome, error = "done", None
     try:
         trainer = Trainer(configs[0], run_dirs[0]) if len(cells) == 1 else Trainer.packed(configs, run_dirs)
-        trainer.run(resume=resume)
+        result = trainer.run(resume=resume, deadline=deadline)
+        if trainer.stopped_at_deadline:
+            steps = (result[0] if isinstance(result, list) else result)["env_steps_per_seed"]
+            outcome = f"{STOPPED}: time limit reached at {steps:,} env steps/seed (checkpointed)"
     except Exception as e:  # one broken cell must not cost the rest of a many-hour grid
         outcome = f"failed: {type(e).__name__}: {e}"
         error = f"{type(e).__name__}: {e}\n\n{traceback.format_exc()}"
@@ -669,6 +676,7 @@ def run_grid(
     jobs: int = 1,
     worker_args: Sequence[str] = (),
     pack: bool = False,
+    deadline: float | None = None,
 ) -> int:
     """Run every selected cell that is not done; returns the exit status (1 if any cell failed).
 
@@ -676,7 +684,8 @@ def run_grid(
     each env's physics is compiled once for all its methods and stepped as one batch.
     ``jobs > 1`` trains up to that many cells (or packs) at once, each in its own
     ``mjx-vcf grid --only`` worker process (``worker_args``: the spec path and the options every
-    worker repeats)."""
+    worker repeats). ``deadline`` (a ``time.time()`` value): running programs checkpoint and stop
+    before it (``Trainer.run``), and no cell starts after it."""
     cells = plan(spec)
     chosen = select(cells, only)
     if shard_spec:
@@ -721,13 +730,20 @@ def run_grid(
     # Units of work: one cell each, or with --pack the cells that share one Program.
     units = make_packs(todo, statuses) if pack else [[c] for c in todo]
     if jobs > 1:
-        failed = _run_parallel(units, chosen, statuses, out_dir, jobs, worker_args, stop_after, pack)
+        # Workers get the deadline through worker_args; here it only stops new launches.
+        launch_until = stop_after
+        if deadline is not None:
+            launch_until = min(deadline - t_start, math.inf if stop_after is None else stop_after)
+        failed = _run_parallel(units, chosen, statuses, out_dir, jobs, worker_args, launch_until, pack)
         return _finish(out_dir, t_start, failed, report)
     position = {c.index: i for i, c in enumerate(chosen, 1)}
     spent_s, spent_work, failed = 0.0, 0, 0
     remaining = sum(c.horizon * len(c.seeds) for c in todo)
     for unit in units:
         elapsed = time.time() - t_start
+        if deadline is not None and time.time() >= deadline:
+            print(f"[grid] --time-limit reached: not starting {unit[0].id} and later cells", flush=True)
+            break
         if stop_after is not None and elapsed >= stop_after:
             print(
                 f"[grid] --stop-after {stop_after:.0f}s reached: not starting {unit[0].id} and later cells",
@@ -746,11 +762,11 @@ def run_grid(
                 f"elapsed {format_seconds(elapsed)} | eta {eta}",
                 flush=True,
             )
-        records = run_pack(unit, out_dir, quiet=quiet)
+        records = run_pack(unit, out_dir, quiet=quiet, deadline=deadline)
         work = sum(c.horizon * len(c.seeds) for c in unit)
         spent_s, spent_work, remaining = spent_s + records[0]["wall_s"], spent_work + work, remaining - work
         for c, record in zip(unit, records, strict=True):
-            if record["outcome"] != "done":
+            if _failed(record["outcome"]):
                 failed += 1
             print(
                 f"[grid] {c.id}: {record['outcome']} ({format_seconds(record['wall_s'])}, {record['action']})",
@@ -770,6 +786,12 @@ def _finish(out_dir: str, t_start: float, failed: int, report: bool) -> int:
 
 
 WORKER_LOG = "grid_worker.log"
+STOPPED = "stopped"
+"""Outcome prefix of a cell its time limit stopped at a checkpoint (partial, not failed)."""
+
+
+def _failed(outcome: str) -> bool:
+    return outcome != "done" and not outcome.startswith(STOPPED)
 
 
 def _run_parallel(
@@ -902,7 +924,7 @@ def _drive_workers(
                 )
                 if code != 0 and outcome == "done":
                     outcome = f"failed: worker exited {code}"
-                if outcome != "done":
+                if _failed(outcome):
                     failed += 1
                 print(
                     f"[grid] {c.id}: {outcome} ({format_seconds(time.time() - t0)}, worker {pid}; log "
@@ -946,6 +968,11 @@ def cmd_grid(args: argparse.Namespace) -> int:
             worker_args += [flag, value]
     for item in args.set or []:
         worker_args += ["--set", item]
+    if args.time_limit is not None and args.time_limit <= 0:
+        raise UserError(f"--time-limit must be > 0 seconds, got {args.time_limit}")
+    deadline = args.deadline if args.time_limit is None else time.time() + args.time_limit
+    if deadline is not None:  # one absolute deadline for the whole grid, workers included
+        worker_args += ["--deadline", repr(deadline)]
     return run_grid(
         spec,
         out_dir,
@@ -958,6 +985,7 @@ def cmd_grid(args: argparse.Namespace) -> int:
         jobs=args.jobs,
         worker_args=worker_args,
         pack=args.pack,
+        deadline=deadline,
     )
 
 
@@ -987,6 +1015,14 @@ def add(subparsers: Any) -> None:
     g.add_argument("--set", action="append", metavar="KEY=VALUE", help="trainer override for every cell")
     g.add_argument("--shard", metavar="I/N", help="run only shard I of N (balanced by horizon)")
     g.add_argument("--stop-after", type=float, metavar="SECONDS", help="start no new cell after this long")
+    g.add_argument(
+        "--time-limit",
+        type=float,
+        metavar="SECONDS",
+        help="stop training this long after the start: running cells checkpoint at their last round "
+        "boundary that fits and stay partial (the next invocation resumes them); for time-limited machines",
+    )
+    g.add_argument("--deadline", type=float, help=argparse.SUPPRESS)  # --time-limit, as passed to workers
     g.add_argument(
         "--jobs",
         type=int,

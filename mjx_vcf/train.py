@@ -596,6 +596,17 @@ HEALTH_SOURCES = ("observation", "reward", "critic_loss", "actor_loss", "alpha_l
 becomes a NaN reward and loss later, so the earliest step and the first source name the cause)."""
 
 
+def committed(tree: Any) -> Any:
+    """Every array of ``tree`` committed to the sharding it already has.
+
+    A checkpoint restores committed arrays while jit outputs (fresh states) are uncommitted, and
+    jit lowers the two to different programs (the committed one carries explicit sharding
+    annotations). Without this, a resumed run missed the persistent compilation cache and
+    recompiled its whole training program: on the H100 grid a resumed pack spent its call
+    compiling (benchmarks/results/h100_2026-12-14/grid_pack_calls.md)."""
+    return jax.tree.map(lambda x: jax.device_put(x, x.sharding), tree)
+
+
 def _rows_bad(x: jax.Array) -> jax.Array:
     """``[S]``: whether each seed's part of ``x`` (seed axis first) holds a NaN or inf."""
     return ~jnp.all(jnp.isfinite(x.reshape(x.shape[0], -1)), axis=-1)
@@ -707,6 +718,9 @@ class Trainer:
         self._executables: dict[int, Any] = {}
         self.compile_s = 0.0
         self._last_saved: int | None = None
+        self._save_s: float | None = None
+        self.stopped_at_deadline = False
+        """The last :meth:`run` stopped early at its ``deadline`` (checkpointed, no summary)."""
 
     def _kept(self) -> str:
         """Which checkpoint a stopped run leaves to resume from (for error messages)."""
@@ -715,6 +729,7 @@ class Trainer:
         return f"the last good checkpoint (env step {self._last_saved:,}) is kept"
 
     def _save(self, states: Any, progress: Progress, eval_index: int, wall: float) -> None:
+        t0 = time.time()
         for g, s, run_dir in zip(
             self.program.groups, self.program._as_groups(states), self.run_dirs, strict=True
         ):
@@ -733,6 +748,7 @@ class Trainer:
                 g.config.keep_checkpoints,
             )
         self._last_saved = int(progress.env_steps)
+        self._save_s = time.time() - t0
 
     def _restore(self, states: Any, progress: Progress) -> tuple[Any, Progress, int, float] | None:
         """(states, progress, eval_index, wall_s) from the newest round that every run of the
@@ -773,15 +789,24 @@ class Trainer:
         out = p._as_groups(p.evaluate(states, p.eval_keys(eval_index), self.config.eval_episodes))
         return [(np.asarray(s), np.asarray(r)) for s, r in out]
 
-    def run(self, resume: bool = False) -> dict[str, Any] | list[dict[str, Any]]:
-        """Train to ``total_steps``; the run's summary (a list of them for a pack)."""
+    def run(
+        self, resume: bool = False, deadline: float | None = None
+    ) -> dict[str, Any] | list[dict[str, Any]]:
+        """Train to ``total_steps``; the run's summary (a list of them for a pack).
+
+        ``deadline`` (a ``time.time()`` value): stop at the last round boundary before it, with a
+        checkpoint there, when the next chunk (measured by the last one, plus a save) would not
+        finish in time. The run is then left resumable without a summary, and
+        :attr:`stopped_at_deadline` is set. This is for time-limited machines: a kill mid-chunk
+        loses everything since the last scheduled checkpoint."""
+        self.stopped_at_deadline = False
         p = self.program
         units = list(zip(self.configs, self.run_dirs, strict=True))
         pack = [c.method for c in self.configs] if p.packed else None
         for d in self.run_dirs:
             os.makedirs(d, exist_ok=True)
         logs = [RunLogger(d, c.seeds, tensorboard=c.tensorboard, progress=c.progress) for c, d in units]
-        states, progress = p.init_states(p.seed_keys())
+        states, progress = committed(p.init_states(p.seed_keys()))
         eval_index, wall_before = 0, 0.0
         self._last_saved = None
         restored = self._restore(states, progress) if resume else None
@@ -890,12 +915,31 @@ class Trainer:
                     or int(progress.rounds) >= self.total_rounds
                 ):
                     self._save(states, progress, eval_index, wall)
+                if deadline is not None and int(progress.rounds) < self.total_rounds:
+                    cycle = time.time() - t0  # this chunk, its evaluation, logging and any save
+                    save = self._save_s if self._save_s is not None else 0.5 * cycle
+                    if time.time() + cycle + save > deadline:
+                        if self._last_saved != env_steps:
+                            self._save(states, progress, eval_index, wall)
+                        for log in logs:
+                            log.write("event", env_steps, event="stopped", reason="deadline")
+                        print(f"[train] stopped at {env_steps:,} env steps/seed before the deadline "
+                              f"(checkpointed; resume to continue): {', '.join(self.run_dirs)}", flush=True)  # fmt: skip
+                        self.stopped_at_deadline = True
+                        break
         finally:
             for log in logs:
                 log.close()
             if channel is not None:
                 channel.close()
         wall = wall_before + time.time() - t_start
+        if self.stopped_at_deadline:  # resumable and unfinished: no summary.json, so no "done"
+            stopped = [
+                {"env": c.env, "method": c.method, "env_steps_per_seed": int(progress.env_steps),
+                 "stopped_at_deadline": True, "wall_s": wall}
+                for c in self.configs
+            ]  # fmt: skip
+            return stopped if pack else stopped[0]
         summaries = []
         for i, (c, d) in enumerate(units):
             plot = plot_learning_curve(d, f"{c.env} / {c.method} ({len(c.seeds)} seeds)")

@@ -10,6 +10,7 @@ import json
 import math
 import os
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -569,3 +570,45 @@ def test_counterfactual_channel_curves_and_section(tmp_path):
         {"envs": ["FetchPush"], "name": "t", "seeds": [1, 2]}, curves, str(tmp_path / "ch")
     )
     assert all(os.path.getsize(p) > 0 for p in paths)
+
+
+def test_time_limit_reaches_the_trainer_and_a_stopped_cell_stays_partial(
+    tiny_grid, tmp_path, monkeypatch, capsys
+):
+    """``--time-limit``: the trainer gets the grid's absolute deadline (its stop logic is
+    tests/test_train.py's business); a cell it stopped is recorded as stopped, not failed, and
+    stays partial for the next invocation."""
+    spec, out = tiny_grid
+    copy = str(tmp_path / "out")
+    shutil.copytree(out, copy)
+    run_dir = os.path.join(copy, "cells", "FetchReach", "her")
+    os.remove(os.path.join(run_dir, "summary.json"))
+    seen: dict = {}
+
+    def stopped_run(self, resume=False, deadline=None):
+        seen["deadline"], seen["resume"] = deadline, resume
+        self.stopped_at_deadline = True
+        return {"env_steps_per_seed": 1234, "stopped_at_deadline": True}
+
+    monkeypatch.setattr("mjx_vcf.train.Trainer.run", stopped_run)
+    t0 = time.time()
+    args = [
+        "grid",
+        spec,
+        "--out",
+        copy,
+        "--quiet",
+        "--no-report",
+        "--only",
+        "method=her",
+        "--time-limit",
+        "600",
+    ]
+    assert main(args) == 0
+    assert t0 + 600 <= seen["deadline"] <= time.time() + 600 and seen["resume"]
+    runs = json.loads(_read(os.path.join(run_dir, "grid_runs.json")))
+    assert runs[-1]["outcome"] == "stopped: time limit reached at 1,234 env steps/seed (checkpointed)"
+    assert "0 cell(s) failed" in capsys.readouterr().out
+    assert main(["grid", spec, "--out", copy, "--dry-run", "--only", "method=her"]) == 0
+    assert " partial " in capsys.readouterr().out.splitlines()[1]
+    assert main(["grid", spec, "--out", copy, "--time-limit", "0"]) == 2  # a clear error, not a silent no-op

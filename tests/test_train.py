@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import time
 
 import jax
 import jax.numpy as jnp
@@ -412,3 +413,44 @@ def test_unpackable_runs_are_refused_clearly(tmp_path):
         Program([a, dataclasses.replace(a, num_envs=4)])
     with pytest.raises(ConfigError, match="as many distinct run directories"):
         Trainer.packed([a, a], [str(tmp_path / "a")] * 2)
+
+
+def test_resumed_states_lower_to_the_fresh_program(tiny_run):
+    """A resumed run must hit the compiled program (and the persistent compilation cache) of a fresh
+    one: restored arrays and fresh states lower to the same training program."""
+    from mjx_vcf import checkpoint
+    from mjx_vcf.train import Program, committed
+
+    run_dir, _ = tiny_run
+    with open(os.path.join(run_dir, "config.json")) as f:
+        program = Program(TrainConfig.from_dict(json.load(f)))
+    states, progress = committed(program.init_states(program.seed_keys()))
+    _, tree, _ = checkpoint.restore_latest(
+        run_dir, checkpoint.abstract({"states": states, "progress": progress})
+    )
+    fresh = program.run_rounds.lower(states, progress, 1).as_text()
+    resumed = program.run_rounds.lower(tree["states"], tree["progress"], 1).as_text()
+    assert fresh == resumed
+
+
+def test_deadline_stops_at_a_checkpoint_and_the_resumed_run_is_unchanged(tiny_run, tmp_path):
+    """A deadline already passed: the run stops after its first chunk with a checkpoint there and
+    no summary; resumed without one, every logged number equals the uninterrupted run's."""
+    from mjx_vcf import checkpoint
+    from mjx_vcf.train import Trainer
+
+    full_dir, _ = tiny_run
+    part_dir = str(tmp_path / "part")
+    # Checkpoints every 400 steps, so the one at 200 is the deadline's own save.
+    trainer = Trainer(tiny_config(part_dir, checkpoint_every=400), part_dir)
+    out = trainer.run(deadline=time.time())
+    assert trainer.stopped_at_deadline and out["stopped_at_deadline"] and out["env_steps_per_seed"] == 200
+    assert not os.path.exists(os.path.join(part_dir, "summary.json"))
+    assert checkpoint.steps(part_dir) == [2]  # round 2 = 200 env steps per seed
+    with open(os.path.join(part_dir, "metrics.jsonl")) as f:
+        assert sum('"event": "stopped"' in line for line in f) == 1
+    resumed = Trainer(tiny_config(part_dir, checkpoint_every=400), part_dir)
+    resumed.run(resume=True)
+    assert not resumed.stopped_at_deadline
+    assert _eval_rows(part_dir) == _eval_rows(full_dir)
+    assert _train_rows(part_dir) == _train_rows(full_dir)
