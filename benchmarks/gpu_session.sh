@@ -58,8 +58,9 @@ for part in ${1//,/ }; do
       job packbench 200 400 python3 benchmarks/pack_bench.py --env FetchPush --methods her,per,oracle-cf \
         --num-envs 64 --backend mjx --rounds 2 --out "$OUT" ;;
     sweep)  # issue 2: solver settings' throughput and contact parity at the training batch
-      job sweep 150 220 python3 benchmarks/env_bench.py --tasks FetchPush --backend mjx --batches 1536 --steps 10 \
-        --solver-sweep 100/50,10/10,4/8 --sweep-batch 1536 --sweep-tasks FetchPush --out "$OUT" ;;
+      # (closed loop too: open-loop replays through contact diverge at 10/10 in MJX on CPU, PARITY.md)
+      job sweep 150 300 python3 benchmarks/env_bench.py --tasks FetchPush --backend mjx --batches 1536 --steps 10 \
+        --solver-sweep 100/50,10/10,4/8 --sweep-batch 1536 --sweep-tasks FetchPush --sweep-closed-loop --out "$OUT" ;;
     trainbench)  # issue 3: physics vs learner per vector step at two env counts
       job trainbench 150 240 python3 benchmarks/train_bench.py --env FetchPush --num-envs 128,512 --rounds 2 \
         --backend mjx --out "$OUT" ;;
