@@ -27,7 +27,6 @@ import dataclasses
 import datetime
 import hashlib
 import json
-import math
 import os
 import platform
 import shutil
@@ -729,11 +728,11 @@ def run_grid(
             print(f"[grid] {_status_line(i, len(chosen), c, statuses[c.index])} -> skipped", flush=True)
     # Units of work: one cell each, or with --pack the cells that share one Program.
     units = make_packs(todo, statuses) if pack else [[c] for c in todo]
+    # No cell starts after --stop-after or the --time-limit deadline (an absolute time for both
+    # paths; parallel workers get the deadline itself through worker_args).
+    cutoffs = [t for t in (None if stop_after is None else t_start + stop_after, deadline) if t is not None]
+    launch_until = min(cutoffs) if cutoffs else None
     if jobs > 1:
-        # Workers get the deadline through worker_args; here it only stops new launches.
-        launch_until = stop_after
-        if deadline is not None:
-            launch_until = min(deadline - t_start, math.inf if stop_after is None else stop_after)
         failed = _run_parallel(units, chosen, statuses, out_dir, jobs, worker_args, launch_until, pack)
         return _finish(out_dir, t_start, failed, report)
     position = {c.index: i for i, c in enumerate(chosen, 1)}
@@ -741,14 +740,8 @@ def run_grid(
     remaining = sum(c.horizon * len(c.seeds) for c in todo)
     for unit in units:
         elapsed = time.time() - t_start
-        if deadline is not None and time.time() >= deadline:
-            print(f"[grid] --time-limit reached: not starting {unit[0].id} and later cells", flush=True)
-            break
-        if stop_after is not None and elapsed >= stop_after:
-            print(
-                f"[grid] --stop-after {stop_after:.0f}s reached: not starting {unit[0].id} and later cells",
-                flush=True,
-            )
+        if launch_until is not None and time.time() >= launch_until:
+            print(f"[grid] {LAUNCH_CUTOFF}: not starting {unit[0].id} and later cells", flush=True)
             break
         eta = (
             f"{format_seconds(spent_s / spent_work * remaining)}"
@@ -786,6 +779,7 @@ def _finish(out_dir: str, t_start: float, failed: int, report: bool) -> int:
 
 
 WORKER_LOG = "grid_worker.log"
+LAUNCH_CUTOFF = "--stop-after / --time-limit reached"
 STOPPED = "stopped"
 """Outcome prefix of a cell its time limit stopped at a checkpoint (partial, not failed)."""
 
@@ -801,7 +795,7 @@ def _run_parallel(
     out_dir: str,
     jobs: int,
     worker_args: Sequence[str],
-    stop_after: float | None,
+    launch_until: float | None,
     pack: bool,
 ) -> int:
     """Train ``units`` (cells, or packs of cells) in up to ``jobs`` concurrent worker processes;
@@ -832,7 +826,17 @@ def _run_parallel(
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
     try:
         failed = _drive_workers(
-            queue, running, position, len(chosen), statuses, out_dir, jobs, worker_args, stop_after, env, pack
+            queue,
+            running,
+            position,
+            len(chosen),
+            statuses,
+            out_dir,
+            jobs,
+            worker_args,
+            launch_until,
+            env,
+            pack,
         )
     finally:
         if main_thread:
@@ -874,7 +878,7 @@ def _drive_workers(
     out_dir: str,
     jobs: int,
     worker_args: Sequence[str],
-    stop_after: float | None,
+    launch_until: float | None,
     env: dict[str, str],
     pack: bool,
 ) -> int:
@@ -883,10 +887,9 @@ def _drive_workers(
     t_start, failed = time.time(), 0
     while queue or running:
         while queue and len(running) < jobs:
-            if stop_after is not None and time.time() - t_start >= stop_after:
+            if launch_until is not None and time.time() >= launch_until:
                 print(
-                    f"[grid] --stop-after {stop_after:.0f}s reached: not starting "
-                    f"{', '.join(c.id for unit in queue for c in unit)}",
+                    f"[grid] {LAUNCH_CUTOFF}: not starting {', '.join(c.id for unit in queue for c in unit)}",
                     flush=True,
                 )
                 queue.clear()
