@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 from mjx_vcf.replay import buffer, per, sampling, sum_tree
 from mjx_vcf.replay.buffer import EpisodeBatch
 from mjx_vcf.replay.sampling import SamplerConfig
+from tests.strategies import float32_choices
 
 SETTINGS = settings(
     max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow]
@@ -125,9 +126,9 @@ def all_leaves_weights(state, step, config):
 cases = st.fixed_dictionaries(
     {
         "n_stored": st.integers(1, E),
-        "td": hnp.arrays(np.float32, E * T, elements=st.sampled_from([0.0, 1e-3, 0.1, 0.5, 1.0, 3.0, 40.0])),
+        "td": hnp.arrays(np.float32, E * T, elements=float32_choices(0.0, 1e-3, 0.1, 0.5, 1.0, 3.0, 40.0)),
         "t_fail": hnp.arrays(np.int32, E, elements=st.integers(0, T - 1)),
-        "score": hnp.arrays(np.float32, E, elements=st.sampled_from([-1.0, 0.0, 0.2, 1.0, 5.0])),
+        "score": hnp.arrays(np.float32, E, elements=float32_choices(-1.0, 0.0, 0.2, 1.0, 5.0)),
         "localised": hnp.arrays(np.bool_, E),
         "step": st.sampled_from(STEPS),
     }

@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from mjx_vcf.replay import sum_tree
 from mjx_vcf.replay.sum_tree import MIN, SUM
+from tests.strategies import float32_choices
 
 SETTINGS = settings(
     max_examples=30, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow]
@@ -44,7 +45,7 @@ def write(tree, idx: np.ndarray, val: np.ndarray):
 batches = st.lists(
     st.tuples(
         hnp.arrays(np.int32, BATCH, elements=st.integers(0, LEAVES - 1)),
-        hnp.arrays(np.float32, BATCH, elements=st.sampled_from([0.0, 1e-6, 0.3, 1.0, 7.5, 1e3])),
+        hnp.arrays(np.float32, BATCH, elements=float32_choices(0.0, 1e-6, 0.3, 1.0, 7.5, 1e3)),
     ),
     min_size=1,
     max_size=4,
@@ -93,7 +94,7 @@ def test_masked_and_out_of_range_writes_change_nothing():
 
 @SETTINGS
 @given(
-    leaves=hnp.arrays(np.float32, LEAVES, elements=st.sampled_from([0.0, 0.0, 1e-7, 0.5, 2.0, 1e4])),
+    leaves=hnp.arrays(np.float32, LEAVES, elements=float32_choices(0.0, 0.0, 1e-7, 0.5, 2.0, 1e4)),
     fractions=hnp.arrays(np.float64, BATCH, elements=st.floats(0.0, 1.0)),
 )
 def test_descent_never_returns_zero_mass_and_matches_cumsum(leaves, fractions):
