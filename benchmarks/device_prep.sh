@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Prepare what a GPU machine of the `device` tool needs beside its image (jax, flax, optax, chex,
-# orbax are there; mujoco, mujoco-mjx, trimesh and the Fetch assets are not). Run here, in the repo
-# root; the folders are git-ignored (.git/info/exclude) and travel with `carry`.
+# orbax are there; mujoco, mujoco-mjx, trimesh, flashbax (replay_bench.py's comparison) and the
+# Fetch assets are not). Run here, in the repo root; the folders are git-ignored
+# (.git/info/exclude) and travel with `carry`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 grep -qx '/.whl/' .git/info/exclude || echo '/.whl/' >> .git/info/exclude
@@ -16,7 +17,7 @@ rm -rf .devruns && mkdir -p .devruns
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
   --platform manylinux2014_x86_64 --platform manylinux1_x86_64 -d .whl \
-  mujoco==3.11.0 mujoco-mjx==3.11.0 trimesh==5.2.4
+  mujoco==3.11.0 mujoco-mjx==3.11.0 trimesh==5.2.4 flashbax==0.1.3
 # Only the Fetch part of gymnasium-robotics' assets, as a namespace package the loader can find.
 src=$(python3 -c "import importlib.util,os;print(os.path.join(list(importlib.util.find_spec('gymnasium_robotics').submodule_search_locations)[0],'envs','assets'))")
 dst=.devpkgs/gymnasium_robotics/envs/assets
