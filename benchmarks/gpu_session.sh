@@ -36,8 +36,12 @@ for part in ${1//,/ }; do
         --set eval_every=$((n * 50)) --set checkpoint_every=1000000000 ;;
     verifier)  # issue 6: batched verifier vs the serial C-MuJoCo baseline (Fetch's Newton 100/50)
       job verifier 150 240 python3 benchmarks/verifier_bench.py --backend mjx --totals 16,1024,16384 --out "$OUT" ;;
+    verifier16k)  # issue 6: the 16,384-candidate point at Fetch's 100/50, one timed call (the 3-call
+      # default did not fit the 240 s job beside the smaller points on the H200)
+      job verifier16k 150 240 python3 benchmarks/verifier_bench.py --backend mjx --totals 16384 --repeats 1 \
+        --out "$OUT/v16k" ;;
     verifier10)  # issue 6: the same under the solver cap 10/10 (PARITY.md, "Solver settings")
-      job verifier10 150 240 python3 benchmarks/verifier_bench.py --backend mjx --totals 1024,16384 \
+      job verifier10 150 240 python3 benchmarks/verifier_bench.py --backend mjx --totals 1024,16384 --repeats 1 \
         --solver-iterations 10 --ls-iterations 10 --out "$OUT/solver10" ;;
     push10)  # issue 3: the Push run under the solver cap 10/10 (only once `sweep` showed MJX parity)
       job push10 300 555 python3 -m mjx_vcf.train --env FetchPush --method her --steps 500000 --num-envs "$n" \

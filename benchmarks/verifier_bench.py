@@ -93,7 +93,7 @@ def serial_gymnasium(task: str, calls: int, rng: np.random.Generator) -> float |
     return 1e3 * (time.perf_counter() - t0) / calls
 
 
-def batched(env, total: int, forks_per_call: int) -> dict[str, float]:
+def batched(env, total: int, forks_per_call: int, repeats: int = 3) -> dict[str, float]:
     e = max(1, min(forks_per_call, total))
     p = max(1, total // e)
     keys = jax.random.split(jax.random.key(0), e)
@@ -105,7 +105,7 @@ def batched(env, total: int, forks_per_call: int) -> dict[str, float]:
     block(run(forks, proposals))
     first = time.perf_counter() - t0
     times = []
-    for _ in range(3):
+    for _ in range(repeats):
         t0 = time.perf_counter()
         out = block(run(forks, proposals))
         times.append(time.perf_counter() - t0)
@@ -115,6 +115,7 @@ def batched(env, total: int, forks_per_call: int) -> dict[str, float]:
         "forks": e,
         "per_fork": p,
         "seconds": t,
+        "timed_calls": repeats,
         "compile_s": max(0.0, first - t),
         "proposals_per_s": e * p / t,
         "accepted_fraction": float(np.asarray(out.accepted).mean()),
@@ -130,8 +131,13 @@ def main() -> None:
     ap.add_argument("--serial-calls", type=int, default=50)
     ap.add_argument("--solver-iterations", type=int, default=None, help="override Fetch's Newton 100")
     ap.add_argument("--ls-iterations", type=int, default=None, help="override Fetch's line search 50")
+    ap.add_argument(
+        "--repeats", type=int, default=3, help="timed calls per point after the compiling one (median)"
+    )
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args()
+    if args.repeats < 1:
+        ap.error("--repeats must be >= 1")
     rng = np.random.default_rng(0)
     raw_ms = serial_raw_mujoco(args.task, args.serial_calls, rng)
     gym_ms = serial_gymnasium(args.task, args.serial_calls, rng)
@@ -164,7 +170,7 @@ def main() -> None:
         )
 
     for total in [int(x) for x in args.totals.split(",")]:
-        row = batched(env, total, args.forks)
+        row = batched(env, total, args.forks, args.repeats)
         row["speedup_vs_raw_serial"] = row["proposals_per_s"] / (1e3 / raw_ms)
         if gym_ms is not None:
             row["speedup_vs_gymnasium_serial"] = row["proposals_per_s"] / (1e3 / gym_ms)
