@@ -389,6 +389,8 @@ def main() -> None:
         capacity = f"{args.episodes * args.horizon:,}"
         table(rows, f"sample({args.batch}) + update({args.batch}) at {capacity} transitions")
         payload["sampler"] = rows
+        if "share" in parts:  # recorded now too: a run cut by a time limit keeps the sampler figures
+            write_result(args.out, "replay", payload)
 
     if "share" in parts:
         learner = make_learner(args.batch, args.learner)
