@@ -52,7 +52,9 @@ def throughput(env, batch: int, steps: int) -> dict[str, float]:
         out = block(run(out[0], actions))
         times.append(time.perf_counter() - t0)
     t = float(np.median(times))
+    overflow = getattr(env.physics, "overflowed", None)  # warp: contact/constraint buffers overflowed
     return {
+        "overflowed_envs": None if overflow is None else int(np.asarray(overflow(out[0].physics)).sum()),
         "batch": batch,
         "steps": steps,
         "reset_compile_s": t_reset,
@@ -120,7 +122,7 @@ def solver_sweep(
     ref_actions = None
     keys = jax.random.split(jax.random.key(42), batch)
     for iters, ls in settings:
-        env = envs.make(task, backend=backend, solver_iterations=iters, ls_iterations=ls)
+        env = envs.make(task, backend=backend, solver_iterations=iters, ls_iterations=ls, max_worlds=batch)
         states = block(jax.jit(jax.vmap(env.reset))(keys))
         closed_loop_success = None
         if ref_actions is None or closed_loop:
@@ -180,7 +182,8 @@ def main() -> None:
     batches = [int(b) for b in args.batches.split(",") if b]
     payload: dict = {"command": " ".join(sys.argv), "throughput": {}, "gymnasium_single_env_steps_per_s": {}}
     for task in tasks:
-        env = envs.make(task, backend=args.backend)
+        # max_worlds: the warp backend's shared contact buffer must hold the largest batch's contacts
+        env = envs.make(task, backend=args.backend, max_worlds=max(batches))
         payload["backend"] = env.config.backend
         rows = []
         for b in batches:

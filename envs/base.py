@@ -17,7 +17,7 @@ import numpy as np
 from flax import struct
 
 from envs.model import CollisionModel, load_model, load_snapshot, model_index
-from envs.physics import BACKENDS, MjxPhysics, MujocoPhysics, Physics, Sensors, host_sensors
+from envs.physics import BACKENDS, MjxPhysics, MujocoPhysics, Physics, Sensors, WarpPhysics, host_sensors
 from envs.tasks import TASKS, TaskSpec
 
 _EPS4 = np.finfo(np.float64).eps * 4.0
@@ -67,7 +67,9 @@ class EnvConfig:
     task: str = "FetchPush"
     """Registry name: FetchReach, FetchPush, FetchPickAndPlace or FetchSlide."""
     backend: str = "auto"
-    """'mjx' (device), 'mujoco' (C MuJoCo host callback) or 'auto' (mjx on GPU/TPU, else mujoco)."""
+    """'mjx' (MJX's JAX implementation, on device), 'warp' (MJX's MuJoCo Warp implementation, on
+    device; needs warp-lang), 'mujoco' (C MuJoCo host callback) or 'auto' (mjx on GPU/TPU, else
+    mujoco)."""
     collision: CollisionModel = "trimmed"
     """'trimmed' (both backends) or 'original' (gymnasium's XML, mujoco backend only)."""
     solver_iterations: int | None = None
@@ -76,6 +78,12 @@ class EnvConfig:
     """Override of opt.ls_iterations (Fetch XML: 50). None keeps the XML's value."""
     tolerance: float | None = None
     """Override of opt.tolerance (Fetch XML: 1e-8). None keeps the XML's value."""
+    zero_margins: bool | None = None
+    """Zero every geom margin (envs.model.zero_contact_margins). None: as the backend needs
+    (warp: yes, others: no); True on the other backends gives warp's model, for parity."""
+    max_worlds: int = 1024
+    """warp only: the most envs stepped in one vmapped batch. MuJoCo Warp shares one contact
+    buffer across the batch, sized per-world default x max_worlds; more contacts overflow it."""
 
 
 def resolve_backend(backend: str) -> str:
@@ -101,14 +109,20 @@ class FetchEnv:
         if config.task not in TASKS:
             raise ValueError(f"unknown Fetch task {config.task!r}; valid: {', '.join(TASKS)}")
         backend = resolve_backend(config.backend)
-        if backend == "mjx" and config.collision == "original":
+        if backend in ("mjx", "warp") and config.collision == "original":
             raise ValueError(
                 "the original Fetch collision meshes do not run in MJX; use collision='trimmed' "
                 "or backend='mujoco'"
             )
+        if config.max_worlds < 1:
+            raise ValueError(f"max_worlds must be >= 1, got {config.max_worlds}")
+        # MuJoCo Warp implements no margin for its box-box / multi-CCD collisions (envs.model).
+        zero_margins = backend == "warp" if config.zero_margins is None else config.zero_margins
+        if backend == "warp" and not zero_margins:
+            raise ValueError("the warp backend needs zero geom margins; leave zero_margins unset")
         self.config = dataclasses.replace(config, backend=backend)
         self.task: TaskSpec = TASKS[config.task]
-        model = load_model(config.task, config.collision)
+        model = load_model(config.task, config.collision, zero_margins)
         if (
             config.solver_iterations is not None
             or config.ls_iterations is not None
@@ -123,9 +137,12 @@ class FetchEnv:
                 model.opt.tolerance = config.tolerance
         self.model: mujoco.MjModel = model
         self.index = model_index(model, self.task)
-        self.setup = load_snapshot(config.task, config.collision)
-        physics_cls = MjxPhysics if backend == "mjx" else MujocoPhysics
-        self.physics: Physics = physics_cls(model, self.task, self.index, self.setup)
+        self.setup = load_snapshot(config.task, config.collision, zero_margins)
+        if backend == "warp":
+            self.physics: Physics = WarpPhysics(model, self.task, self.index, self.setup, config.max_worlds)
+        else:
+            physics_cls = MjxPhysics if backend == "mjx" else MujocoPhysics
+            self.physics = physics_cls(model, self.task, self.index, self.setup)
         self.dt = float(model.opt.timestep * self.task.n_substeps)
         self._initial_gripper_xpos = jnp.asarray(self.setup.initial_gripper_xpos, jnp.float32)
         self._height_offset = jnp.float32(self.setup.height_offset)

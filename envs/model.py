@@ -273,16 +273,37 @@ def env_setup_snapshot(model: mujoco.MjModel, task: TaskSpec) -> Snapshot:
     )
 
 
+def zero_contact_margins(spec: mujoco.MjSpec) -> None:
+    """Set every geom's margin to 0 (MuJoCo Warp's box-box and multi-CCD box/mesh collisions
+    implement no margin, and ``put_model`` refuses a model that has one there).
+
+    In the trimmed Fetch models the only non-zero margins are the finger boxes' and the base
+    box's 1 mm; PARITY.md ("MuJoCo Warp") reports what zeroing them costs against C MuJoCo.
+    Disabling multi-CCD and native CCD instead would change every box-box contact's algorithm,
+    a larger departure than a 1 mm detection margin.
+    """
+    for geom in spec.geoms:
+        geom.margin = 0.0
+
+
 @functools.cache
-def load_model(task_name: str, collision: CollisionModel = "trimmed") -> mujoco.MjModel:
-    """Compiled model with gymnasium's weld edit applied. Cached: treat the result as read-only."""
+def load_model(
+    task_name: str, collision: CollisionModel = "trimmed", zero_margins: bool = False
+) -> mujoco.MjModel:
+    """Compiled model with gymnasium's weld edit applied (and every geom margin zeroed where
+    ``zero_margins``, as the warp backend needs). Cached: treat the result as read-only."""
     if task_name not in TASKS:
         raise ValueError(f"unknown Fetch task {task_name!r}; valid: {', '.join(TASKS)}")
-    model = build_spec(TASKS[task_name], collision).compile()
+    spec = build_spec(TASKS[task_name], collision)
+    if zero_margins:
+        zero_contact_margins(spec)
+    model = spec.compile()
     reset_mocap_welds(model)
     return model
 
 
 @functools.cache
-def load_snapshot(task_name: str, collision: CollisionModel = "trimmed") -> Snapshot:
-    return env_setup_snapshot(load_model(task_name, collision), TASKS[task_name])
+def load_snapshot(
+    task_name: str, collision: CollisionModel = "trimmed", zero_margins: bool = False
+) -> Snapshot:
+    return env_setup_snapshot(load_model(task_name, collision, zero_margins), TASKS[task_name])

@@ -1,6 +1,8 @@
-"""The two physics backends behind the Fetch env API: MJX (on device) and C MuJoCo (host callback).
+"""The physics backends behind the Fetch env API: MJX's JAX implementation (``mjx``), MJX's MuJoCo
+Warp implementation (``warp``, NVIDIA Warp kernels called from the same jitted program) and C
+MuJoCo (``mujoco``, a host callback).
 
-Both implement the same three operations, so obs, reward, goal sampling and reset logic live once
+All implement the same three operations, so obs, reward, goal sampling and reset logic live once
 in :mod:`envs.base`:
 
 * ``reset(object_xy)`` — gymnasium's ``_reset_sim``: ``mj_resetData``, the env-setup snapshot's
@@ -21,6 +23,7 @@ vector (a uint32 array), never rounded to float32.
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import queue
 from collections.abc import Iterator
 from typing import Any, Protocol
@@ -34,7 +37,7 @@ from flax import struct
 from envs.model import ModelIndex, Snapshot
 from envs.tasks import TaskSpec
 
-BACKENDS: tuple[str, ...] = ("mjx", "mujoco")
+BACKENDS: tuple[str, ...] = ("mjx", "warp", "mujoco")
 
 # The fixed end-effector orientation gymnasium adds to the gripper quaternion every step.
 _ROT_CTRL = (1.0, 0.0, 1.0, 0.0)
@@ -240,6 +243,161 @@ class MjxPhysics:
 
     def from_mjdata(self, data: mujoco.MjData) -> Any:
         return self._mjx.put_data(self.model, data)
+
+
+# --------------------------------------------------------------------------------------------
+# MuJoCo Warp backend (MJX's ``impl="warp"``)
+# --------------------------------------------------------------------------------------------
+
+
+def warp_available() -> bool:
+    """Whether MJX can use its MuJoCo Warp implementation here (the ``warp-lang`` package)."""
+    if importlib.util.find_spec("warp") is None:
+        return False
+    from mujoco.mjx import warp as mjx_warp
+
+    return bool(mjx_warp.WARP_INSTALLED)
+
+
+class WarpPhysics(MjxPhysics):
+    """MJX's MuJoCo Warp implementation, stepped inside the jitted program like ``mjx``.
+
+    ``physics`` is a compact dict (:data:`_SNAPSHOT_FIELDS`, the gripper pose the next control
+    reads, and the Warp overflow bits), not an ``mjx.Data``: Warp's contact and constraint buffers
+    are shared by every world of a vmapped batch (``naconmax`` contacts in all), so a per-env
+    pytree that carried them would be broadcast to one buffer per env by ``vmap`` and rejected by
+    the next step. Each env step therefore starts from a fresh data template holding only this
+    state, which is also everything ``mj_step`` reads that it does not recompute.
+
+    ``max_worlds`` sizes the shared contact buffer: MuJoCo Warp's per-world default for the model
+    times the most worlds that will be stepped in one batch. A batch with more contacts than that
+    sets a NARROWPHASE overflow bit in ``physics["overflow"]`` (and Warp drops contacts), which
+    :meth:`overflowed` reads; the trainer's health check stops a run on it.
+    """
+
+    name = "warp"
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        task: TaskSpec,
+        index: ModelIndex,
+        snapshot: Snapshot,
+        max_worlds: int = 1024,
+    ):
+        if not warp_available():
+            raise ImportError(
+                "the warp backend needs warp-lang 1.14.0 (MJX 3.11's Warp FFI): pip install 'mjx-vcf[warp]'"
+            )
+        import warp
+        from mujoco import mjx
+        from mujoco.mjx.third_party.mujoco_warp._src import io as mjw_io
+        from mujoco.mjx.warp import smooth as warp_smooth
+
+        warp.config.quiet = True  # one line per loaded kernel module otherwise
+
+        self._mjx = mjx
+        self._warp_smooth = warp_smooth
+        self.model = model
+        self.task = task
+        self.index = index
+        self.setup = snapshot
+        self.max_worlds = int(max_worlds)
+        self.nconmax_per_world = int(mjw_io._default_nconmax(model))
+        # 2x MuJoCo Warp's guess: Fetch contact states reach ~72 rows (C MuJoCo 63) over its default 64.
+        self.njmax_per_world = 2 * int(mjw_io._default_njmax(model))
+        self.mx = mjx.put_model(model, impl="warp")
+        self._reset_template = mjx.make_data(
+            model,
+            impl="warp",
+            naconmax=self.nconmax_per_world * self.max_worlds,
+            njmax=self.njmax_per_world,
+        )
+        self._fingers = np.asarray(index.finger_qpos_adr)
+        self._finger_dofs = np.asarray(index.finger_dof_adr)
+        self._actuator_qpos = np.asarray(index.actuator_qpos_adr, dtype=np.int32)
+
+    def _refresh_kinematics(self, d):
+        # mjx.com_pos is JAX-only; MJX's Warp module has its own (cdof, subtree_com for the Jacobians).
+        d = self._mjx.kinematics(self.mx, d)
+        return self._warp_smooth.com_pos(self.mx, d)
+
+    def _compact(self, d, overflow: jax.Array) -> dict[str, jax.Array]:
+        g = self.index.gripper_body
+        out = {k: getattr(d, k) for k in self._SNAPSHOT_FIELDS}
+        out["grip_xpos"] = d.xpos[g]
+        out["grip_xquat"] = d.xquat[g]
+        out["overflow"] = jnp.asarray(overflow, jnp.int32).reshape(())
+        return out
+
+    def _data(self, physics: dict[str, jax.Array]):
+        return self._reset_template.replace(**{k: physics[k] for k in self._SNAPSHOT_FIELDS})
+
+    @staticmethod
+    def _overflow_bits(d) -> jax.Array:
+        return jnp.asarray(d._impl.overflow, jnp.int32).reshape(-1)[0]
+
+    def reset(self, object_xy: jax.Array) -> tuple[Any, Sensors]:
+        d, sensors = super().reset(object_xy)
+        return self._compact(d, 0), sensors
+
+    def step(self, physics: Any, action: jax.Array) -> tuple[Any, Sensors]:
+        idx = self.index
+        d = self._data(physics)
+        mocap_pos, mocap_quat, ctrl = fetch_control(
+            jnp,
+            action,
+            physics["grip_xpos"],
+            physics["grip_xquat"],
+            d.qpos[self._actuator_qpos],
+            self.task.block_gripper,
+        )
+        d = d.replace(
+            mocap_pos=d.mocap_pos.at[idx.mocap_id].set(mocap_pos),
+            mocap_quat=d.mocap_quat.at[idx.mocap_id].set(mocap_quat),
+            ctrl=ctrl.astype(d.ctrl.dtype),
+        )
+        d = jax.lax.fori_loop(0, self.task.n_substeps, lambda _, x: self._mjx.step(self.mx, x), d)
+        overflow = physics["overflow"] | self._overflow_bits(d)
+        if self.task.block_gripper:
+            d = d.replace(qpos=d.qpos.at[self._fingers].set(0.0))
+            d = self._refresh_kinematics(d)
+        return self._compact(d, overflow), self._sensors(d)
+
+    def snapshot(self, physics: Any) -> dict[str, jax.Array]:
+        """The compact physics value is already the fork point."""
+        return physics
+
+    def restore(self, snapshot: dict[str, jax.Array]) -> tuple[Any, Sensors]:
+        """Exact integration state, gripper pose as stored (so the next control reads what it
+        would have read in the original episode); sensors from a kinematics pass."""
+        d = self._refresh_kinematics(self._data(snapshot))
+        return dict(snapshot), self._sensors(d)
+
+    def overflowed(self, physics: Any) -> jax.Array:
+        """True where a step since reset overflowed a Warp buffer (contacts dropped)."""
+        return physics["overflow"] != 0
+
+    def to_mjdata(self, physics: Any) -> mujoco.MjData:
+        p = jax.device_get(physics)
+        data = mujoco.MjData(self.model)
+        for k in self._SNAPSHOT_FIELDS:
+            value = np.asarray(p[k], dtype=np.float64)
+            if k == "time":
+                data.time = float(value)
+            else:
+                getattr(data, k)[:] = value.reshape(getattr(data, k).shape)
+        mujoco.mj_forward(self.model, data)
+        return data
+
+    def from_mjdata(self, data: mujoco.MjData) -> Any:
+        f32 = jnp.float32
+        out = {k: jnp.asarray(getattr(data, k), f32) for k in self._SNAPSHOT_FIELDS}
+        g = self.index.gripper_body
+        out["grip_xpos"] = jnp.asarray(data.xpos[g], f32)
+        out["grip_xquat"] = jnp.asarray(data.xquat[g], f32)
+        out["overflow"] = jnp.int32(0)
+        return out
 
 
 # --------------------------------------------------------------------------------------------

@@ -206,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="the embedded default job: SAC+HER on FetchReach, 3 seeds, 20k steps")
     d.add_argument("--out", help="run directory (default runs/demo)")
-    d.add_argument("--backend", help="auto | mjx | mujoco")
+    d.add_argument("--backend", help="auto | mjx | warp | mujoco")
     d.set_defaults(func=cmd_demo)
 
     t = sub.add_parser("train", help="train one (env, method) on all its seeds in one program")
@@ -220,7 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--eval-every", type=int, dest="eval_every")
     t.add_argument("--checkpoint-every", type=int, dest="checkpoint_every")
     t.add_argument("--replay-capacity", type=int, dest="replay_capacity")
-    t.add_argument("--backend", help="auto | mjx | mujoco")
+    t.add_argument("--backend", help="auto | mjx | warp | mujoco")
     t.add_argument("--collision", help="trimmed | original")
     t.add_argument("--out", help="run directory")
     t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its newest checkpoint")

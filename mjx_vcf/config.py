@@ -101,7 +101,8 @@ class TrainConfig:
     method: str = "her"
     """Named method preset (see METHODS); sets HER/sampler/channel fields."""
     backend: str = "auto"
-    """Physics: 'mjx' (device), 'mujoco' (C MuJoCo callback) or 'auto' (mjx on GPU, else mujoco)."""
+    """Physics: 'mjx' (MJX-JAX, device), 'warp' (MJX's MuJoCo Warp, device; needs warp-lang),
+    'mujoco' (C MuJoCo callback) or 'auto' (mjx on GPU, else mujoco)."""
     collision: str = "trimmed"
     """Collision model: 'trimmed' (both backends) or 'original' (mujoco backend only)."""
     solver_iterations: int | None = None
@@ -175,11 +176,11 @@ class TrainConfig:
             problems.append(f"env {self.env!r} unknown; valid: {', '.join(TASKS)}")
         if self.method not in METHODS:
             problems.append(f"method {self.method!r} unknown; valid: {', '.join(METHODS)}")
-        if self.backend not in ("auto", "mjx", "mujoco"):
-            problems.append(f"backend {self.backend!r} unknown; valid: auto, mjx, mujoco")
+        if self.backend not in ("auto", "mjx", "warp", "mujoco"):
+            problems.append(f"backend {self.backend!r} unknown; valid: auto, mjx, warp, mujoco")
         if self.collision not in ("trimmed", "original"):
             problems.append(f"collision {self.collision!r} unknown; valid: trimmed, original")
-        if self.collision == "original" and self.backend == "mjx":
+        if self.collision == "original" and self.backend in ("mjx", "warp"):
             problems.append("collision 'original' runs only on the mujoco backend")
         for name in (
             "total_steps",

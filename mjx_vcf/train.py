@@ -392,6 +392,17 @@ class Group:
         return s.replace(replay=replay, obs_stats=obs_stats, goal_stats=goal_stats), metrics, pending
 
 
+def max_worlds(configs: tuple[TrainConfig, ...], mesh=None) -> int:
+    """The most envs any one vmapped env call of a program steps: training (every group's seeds x
+    num_envs), evaluation (seeds x eval_episodes) or the verifier (seeds x forks x candidates, twice
+    for a pack's mixed oracle/geometric rollout). Sizes the warp backend's shared contact buffer."""
+    seeds = sum(distributed.padded_size(len(c.seeds), mesh) for c in configs)
+    per_seed = max(
+        max(c.num_envs, c.eval_episodes, 2 * c.cf.forks_per_round * c.cf.candidates) for c in configs
+    )
+    return seeds * per_seed
+
+
 class Program:
     """The compiled pieces of a run (or of a pack of runs): env, groups and the jitted
     round/eval functions.
@@ -416,6 +427,7 @@ class Program:
             collision=first.collision,
             solver_iterations=first.solver_iterations,
             ls_iterations=first.ls_iterations,
+            max_worlds=max_worlds(configs, mesh),
         )
         if self.env.max_episode_steps != HORIZON:
             raise ConfigError(f"episode horizon {self.env.max_episode_steps} != {HORIZON}")
