@@ -23,7 +23,7 @@ job() { # name min_s max_s command...
   if ((l < min)); then echo "[session] skip $name: ${l}s left, needs ${min}s"; return; fi
   ((max > l)) && max=$l
   echo "[session $(date +%T)] $name (up to ${max}s)"
-  timeout "$max" "$@" 2>&1 | grep -v -i "warp\|adroit" | tail -40
+  timeout "$max" "$@" 2>&1 | grep -v -i -E "^(Warp|Module) |^   (CUDA|Devices|Kernel|\"c|/)|adroit" | tail -40
   echo "[session $(date +%T)] $name done after $((SECONDS - t0))s of the call"
 }
 n=${PUSH_N:-512}
@@ -68,6 +68,22 @@ for part in ${1//,/ }; do
     trainbench)  # issue 3: physics vs learner per vector step at two env counts
       job trainbench 150 240 python3 benchmarks/train_bench.py --env FetchPush --num-envs 128,512 --rounds 2 \
         --backend mjx --out "$OUT" ;;
+    mjxenv)  # MJX-JAX env throughput, the baseline beside warpenv on the same machine
+      job mjxenv 120 300 python3 benchmarks/env_bench.py --tasks "${ENV_TASKS:-FetchPush,FetchSlide}" --backend mjx \
+        --batches "${ENV_BATCHES:-1,256,1536,4096,16384}" --steps 10 --out "$OUT/mjx" ;;
+    warpenv)  # MuJoCo Warp env throughput (needs warp-lang on PYTHONPATH: benchmarks/README.md, "warp")
+      job warpenv 60 300 python3 benchmarks/env_bench.py --tasks "${ENV_TASKS:-FetchPush,FetchSlide}" --backend warp \
+        --batches "${ENV_BATCHES:-1,256,1536,4096,16384}" --steps 10 --out "$OUT/warp" ;;
+    warpparity)  # warp (and MJX-JAX where WARP_PARITY_BACKENDS names it) against C MuJoCo, all tasks
+      job warpparity 100 330 python3 benchmarks/warp_parity.py --tasks all --episodes 200 \
+        --backends "${WARP_PARITY_BACKENDS:-warp}" --solvers 100/50,10/10 --out "$OUT" ;;
+    pushwarp)  # the 500k x 3-seed FetchPush SAC+HER run on the warp backend
+      job pushwarp 200 580 python3 -m mjx_vcf.train --env FetchPush --method her --steps 500000 --num-envs "$n" \
+        --seeds 42,123,999 --backend warp --out "/tmp/runs/push_her_warp_n$n" --set tensorboard=false \
+        --set progress=false --set eval_every=$((n * 50)) --set checkpoint_every=1000000000 ;;
+    verifierwarp)  # the batched verifier on warp
+      job verifierwarp 100 240 python3 benchmarks/verifier_bench.py --backend warp --totals 16,1024,16384 \
+        --repeats 2 --out "$OUT/vwarp" ;;
     *) echo "[session] unknown part $part" ;;
   esac
 done

@@ -146,11 +146,13 @@ def main() -> None:
         print(
             f"[serial] gymnasium env.step: {gym_ms:.2f} ms/call ({1e3 / gym_ms:,.1f} proposals/s)", flush=True
         )
+    totals = [int(x) for x in args.totals.split(",")]
     env = envs.make(
         args.task,
         backend=args.backend,
         solver_iterations=args.solver_iterations,
         ls_iterations=args.ls_iterations,
+        max_worlds=max(totals),  # warp: its shared contact buffer holds the largest call's contacts
     )
     rows: list[dict] = []
 
@@ -169,7 +171,7 @@ def main() -> None:
             },
         )
 
-    for total in [int(x) for x in args.totals.split(",")]:
+    for total in totals:
         row = batched(env, total, args.forks, args.repeats)
         row["speedup_vs_raw_serial"] = row["proposals_per_s"] / (1e3 / raw_ms)
         if gym_ms is not None:
