@@ -176,24 +176,34 @@ def main() -> None:
     ap.add_argument(
         "--sweep-closed-loop", action="store_true", help="closed-loop scripted success under every setting"
     )
+    ap.add_argument(
+        "--warp-graph-mode", default="warp", help="warp backend: CUDA graph capture mode(s), comma list"
+    )
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args()
     tasks = [t for t in args.tasks.split(",") if t]
     batches = [int(b) for b in args.batches.split(",") if b]
     payload: dict = {"command": " ".join(sys.argv), "throughput": {}, "gymnasium_single_env_steps_per_s": {}}
+    graph_modes = [m for m in args.warp_graph_mode.split(",") if m]
     for task in tasks:
-        # max_worlds: the warp backend's shared contact buffer must hold the largest batch's contacts
-        env = envs.make(task, backend=args.backend, max_worlds=max(batches))
-        payload["backend"] = env.config.backend
         rows = []
-        for b in batches:
-            row = throughput(env, b, args.steps)
-            rows.append(row)
-            print(
-                f"[throughput] {task} {env.config.backend} batch {b:>6}: {row['env_steps_per_s']:>10,.0f} env-steps/s "
-                f"({row['ms_per_vector_step']:.2f} ms/vector step, compile {row['compile_s']:.1f}s)",
-                flush=True,
-            )
+        for mode in graph_modes:
+            # max_worlds: the warp backend's shared contact buffer must hold the largest batch's contacts
+            env = envs.make(task, backend=args.backend, max_worlds=max(batches), warp_graph_mode=mode)
+            payload["backend"] = env.config.backend
+            warp = env.config.backend == "warp"
+            for b in batches:
+                row = throughput(env, b, args.steps)
+                row["warp_graph_mode"] = mode if warp else None
+                rows.append(row)
+                print(
+                    f"[throughput] {task} {env.config.backend}{f' ({mode})' if warp else ''} batch {b:>6}: "
+                    f"{row['env_steps_per_s']:>10,.0f} env-steps/s ({row['ms_per_vector_step']:.2f} ms/vector "
+                    f"step, compile {row['compile_s']:.1f}s)",
+                    flush=True,
+                )
+            if not warp:
+                break  # the graph mode means nothing to the other backends
         payload["throughput"][task] = rows
         g = gymnasium_single_env(task)
         payload["gymnasium_single_env_steps_per_s"][task] = g

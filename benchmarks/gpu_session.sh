@@ -73,7 +73,8 @@ for part in ${1//,/ }; do
         --batches "${ENV_BATCHES:-1,256,1536,4096,16384}" --steps 10 --out "$OUT/mjx" ;;
     warpenv)  # MuJoCo Warp env throughput (needs warp-lang on PYTHONPATH: benchmarks/README.md, "warp")
       job warpenv 60 300 python3 benchmarks/env_bench.py --tasks "${ENV_TASKS:-FetchPush,FetchSlide}" --backend warp \
-        --batches "${ENV_BATCHES:-1,256,1536,4096,16384}" --steps 10 --out "$OUT/warp" ;;
+        --batches "${ENV_BATCHES:-1,256,1536,4096,16384}" --steps 10 --warp-graph-mode "${WARP_GRAPH_MODE:-warp}" \
+        --out "$OUT/warp" ;;
     warpparity)  # warp (and MJX-JAX where WARP_PARITY_BACKENDS names it) against C MuJoCo, all tasks
       job warpparity 100 330 python3 benchmarks/warp_parity.py --tasks all --episodes 200 \
         --backends "${WARP_PARITY_BACKENDS:-warp}" --solvers 100/50,10/10 --out "$OUT" ;;

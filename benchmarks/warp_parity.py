@@ -31,7 +31,6 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import envs
@@ -122,12 +121,17 @@ def run_task(task: str, args, device: str) -> dict:
     }
     acts = c_actions[:n_open]
     (c_grip, c_obj), _ = replay(ref, keys[:n_open], acts)
-    row["buffers_c"] = buffer_needs(ref, c_states_per_step(ref, keys[: args.buffer_episodes], acts[: args.buffer_episodes]))
+    row["buffers_c"] = buffer_needs(
+        ref, c_states_per_step(ref, keys[: args.buffer_episodes], acts[: args.buffer_episodes])
+    )
 
     trimmed = envs.make(task, backend="mujoco")
     (t_grip, t_obj), _ = replay(trimmed, keys[:n_open], acts)
     row["margin_edit_c"] = {"grip_mm": errors_mm(t_grip, c_grip), "object_mm": errors_mm(t_obj, c_obj)}
-    print(f"[{task}] C: success {row['mujoco']['closed_loop_success']:.3f}, buffers {row['buffers_c']}", flush=True)
+    print(
+        f"[{task}] C: success {row['mujoco']['closed_loop_success']:.3f}, buffers {row['buffers_c']}",
+        flush=True,
+    )
 
     for backend in args.backends:
         for solver in args.solvers:

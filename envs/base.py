@@ -84,6 +84,9 @@ class EnvConfig:
     max_worlds: int = 1024
     """warp only: the most envs stepped in one vmapped batch. MuJoCo Warp shares one contact
     buffer across the batch, sized per-world default x max_worlds; more contacts overflow it."""
+    warp_graph_mode: str = "warp"
+    """warp only: CUDA graph capture of the Warp FFI calls, one of WARP_GRAPH_MODES ('warp' is
+    MJX's default: Warp captures and replays a graph per call site)."""
 
 
 def resolve_backend(backend: str) -> str:
@@ -139,7 +142,9 @@ class FetchEnv:
         self.index = model_index(model, self.task)
         self.setup = load_snapshot(config.task, config.collision, zero_margins)
         if backend == "warp":
-            self.physics: Physics = WarpPhysics(model, self.task, self.index, self.setup, config.max_worlds)
+            self.physics: Physics = WarpPhysics(
+                model, self.task, self.index, self.setup, config.max_worlds, config.warp_graph_mode
+            )
         else:
             physics_cls = MjxPhysics if backend == "mjx" else MujocoPhysics
             self.physics = physics_cls(model, self.task, self.index, self.setup)

@@ -38,6 +38,8 @@ from envs.model import ModelIndex, Snapshot
 from envs.tasks import TaskSpec
 
 BACKENDS: tuple[str, ...] = ("mjx", "warp", "mujoco")
+# MJX's Warp FFI graph capture modes (warp's JaxCallableGraphMode, lower-cased).
+WARP_GRAPH_MODES: tuple[str, ...] = ("none", "jax", "warp", "warp_staged", "warp_staged_ex")
 
 # The fixed end-effector orientation gymnasium adds to the gripper quaternion every step.
 _ROT_CTRL = (1.0, 0.0, 1.0, 0.0)
@@ -284,15 +286,19 @@ class WarpPhysics(MjxPhysics):
         index: ModelIndex,
         snapshot: Snapshot,
         max_worlds: int = 1024,
+        graph_mode: str = "warp",
     ):
         if not warp_available():
             raise ImportError(
                 "the warp backend needs warp-lang 1.14.0 (MJX 3.11's Warp FFI): pip install 'mjx-vcf[warp]'"
             )
+        if graph_mode not in WARP_GRAPH_MODES:
+            raise ValueError(f"unknown warp graph mode {graph_mode!r}; valid: {', '.join(WARP_GRAPH_MODES)}")
         import warp
         from mujoco import mjx
         from mujoco.mjx.third_party.mujoco_warp._src import io as mjw_io
         from mujoco.mjx.warp import smooth as warp_smooth
+        from mujoco.mjx.warp import types as mjxw_types
 
         warp.config.quiet = True  # one line per loaded kernel module otherwise
 
@@ -306,7 +312,8 @@ class WarpPhysics(MjxPhysics):
         self.nconmax_per_world = int(mjw_io._default_nconmax(model))
         # 2x MuJoCo Warp's guess: Fetch contact states reach ~72 rows (C MuJoCo 63) over its default 64.
         self.njmax_per_world = 2 * int(mjw_io._default_njmax(model))
-        self.mx = mjx.put_model(model, impl="warp")
+        self.graph_mode = graph_mode
+        self.mx = mjx.put_model(model, impl="warp", graph_mode=mjxw_types.GraphMode[graph_mode.upper()])
         self._reset_template = mjx.make_data(
             model,
             impl="warp",

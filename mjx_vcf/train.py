@@ -280,6 +280,9 @@ class Group:
         (states, metrics, verifier candidates or None) for :meth:`finish_round`."""
         health = _first_nonfinite(bad, final_env.obs, start_env_steps, self.num_envs)
         health["td_rejected"] = jnp.sum(metrics.pop("td_rejected"), axis=0)
+        overflowed = getattr(self.env.physics, "overflowed", None)  # warp: a shared buffer ran out
+        if overflowed is not None:
+            health["physics_overflow"] = jnp.sum(jax.vmap(jax.vmap(overflowed))(final_env.physics), axis=-1)
         obs_t, ag_t, act_t, snap_t = records  # [T, S, N, ...]
 
         def episode_major(x):  # [T, S, N, ...] -> [S, N, T, ...]
@@ -648,6 +651,13 @@ def _check_health(health: dict[str, np.ndarray], seeds: tuple[int, ...], kept: s
     """Raise TrainingDiverged naming the earliest non-finite source of a chunk (``health``:
     ``[rounds, S]`` first-step arrays from the training program; ``where`` prefixes the message,
     e.g. the method of a packed run)."""
+    overflow = np.asarray(health.get("physics_overflow", 0))
+    if np.any(overflow > 0):
+        raise TrainingDiverged(
+            f"{where}the warp physics overflowed its shared contact/constraint buffers in a training "
+            f"round (MuJoCo Warp drops contacts then, so the physics is not trustworthy); training "
+            f"stopped before saving, {kept}"
+        )
     found = []
     for order, source in enumerate(HEALTH_SOURCES):
         first = np.asarray(health[source])
