@@ -17,7 +17,16 @@ import numpy as np
 from flax import struct
 
 from envs.model import CollisionModel, load_model, load_snapshot, model_index
-from envs.physics import BACKENDS, MjxPhysics, MujocoPhysics, Physics, Sensors, WarpPhysics, host_sensors
+from envs.physics import (
+    BACKENDS,
+    MjxPhysics,
+    MujocoPhysics,
+    Physics,
+    Sensors,
+    WarpPhysics,
+    host_sensors,
+    resolve_threads,
+)
 from envs.tasks import TASKS, TaskSpec
 
 _EPS4 = np.finfo(np.float64).eps * 4.0
@@ -84,6 +93,11 @@ class EnvConfig:
     max_worlds: int = 1024
     """warp only: the most envs stepped in one vmapped batch. MuJoCo Warp shares one contact
     buffer across the batch, sized per-world default x max_worlds; more contacts overflow it."""
+    threads: int | None = None
+    """mujoco backend only: native threads a batch's host callback is split over (MuJoCo releases
+    the GIL inside mj_step, so the batch steps on several cores at once). None: the cores this
+    process may use, ``len(os.sched_getaffinity(0))``; 1: one core, the envs one after another.
+    Never changes a number: every env is stepped on its own, bit-for-bit as on one thread."""
 
 
 def resolve_backend(backend: str) -> str:
@@ -116,6 +130,7 @@ class FetchEnv:
             )
         if config.max_worlds < 1:
             raise ValueError(f"max_worlds must be >= 1, got {config.max_worlds}")
+        resolve_threads(config.threads)  # a bad value fails here on every backend, not only mujoco's
         # MuJoCo Warp implements no margin for its box-box / multi-CCD collisions (envs.model).
         zero_margins = backend == "warp" if config.zero_margins is None else config.zero_margins
         if backend == "warp" and not zero_margins:
@@ -140,9 +155,10 @@ class FetchEnv:
         self.setup = load_snapshot(config.task, config.collision, zero_margins)
         if backend == "warp":
             self.physics: Physics = WarpPhysics(model, self.task, self.index, self.setup, config.max_worlds)
+        elif backend == "mjx":
+            self.physics = MjxPhysics(model, self.task, self.index, self.setup)
         else:
-            physics_cls = MjxPhysics if backend == "mjx" else MujocoPhysics
-            self.physics = physics_cls(model, self.task, self.index, self.setup)
+            self.physics = MujocoPhysics(model, self.task, self.index, self.setup, config.threads)
         self.dt = float(model.opt.timestep * self.task.n_substeps)
         self._initial_gripper_xpos = jnp.asarray(self.setup.initial_gripper_xpos, jnp.float32)
         self._height_offset = jnp.float32(self.setup.height_offset)

@@ -17,15 +17,19 @@ Why two backends: on a 2-core CPU MJX costs ~12-20 ms per ``mj_step`` (the step 
 ops, overhead-bound), C MuJoCo ~18 us. MJX is for the GPU, C MuJoCo for CPU work and for parity
 against gymnasium: run on the ``original`` model it reproduces gymnasium's trajectories to the bit,
 because its physics state crosses into JAX as the raw bits of the float64 ``mjSTATE_INTEGRATION``
-vector (a uint32 array), never rounded to float32.
+vector (a uint32 array), never rounded to float32. Its host callbacks split the batch over a
+persistent pool of native threads (``EnvConfig.threads``), one MjData per chunk; MuJoCo releases the
+GIL inside ``mj_step``, so a batch steps on every core, with results independent of the split.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import importlib.util
+import os
 import queue
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any, Protocol
 
 import jax
@@ -415,28 +419,75 @@ def _bits_to_state(bits: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(bits, dtype=np.uint32).view(np.float64)
 
 
+def available_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask, which containers and ``taskset``
+    narrow; ``os.cpu_count()`` would count the host's)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity API (macOS)
+        return os.cpu_count() or 1
+
+
+def resolve_threads(threads: int | None) -> int:
+    """``EnvConfig.threads`` as a worker count: None means every core this process may use."""
+    if threads is None:
+        return available_cores()
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads must be None or an integer >= 1, got {threads!r}")
+    return threads
+
+
 class MujocoPhysics:
-    """C MuJoCo through ``jax.pure_callback``.
+    """C MuJoCo through ``jax.pure_callback``, the batch split over a pool of native threads.
 
     ``physics`` is uint32[2 * (state_size + 7)]: the bits of the float64 ``mjSTATE_INTEGRATION``
     vector followed by the gripper body's xpos and xquat as the data held them when the step ended
     (the next ``mocap_set_action`` reads those, and after ``mj_step`` without a callback forward
     they are the kinematics of the last substep's start, which the state vector cannot recreate).
-    Nothing is rounded between steps."""
+    Nothing is rounded between steps.
+
+    ``threads``: workers a batch is split over (None: every core this process may use). MuJoCo
+    releases the GIL inside ``mj_step`` / ``mj_forward``, so contiguous chunks of the batch, each
+    on its own MjData, step in parallel. Every env writes its results at its own index and envs
+    never interact, so the output is bit-for-bit the same for any thread count."""
 
     name = "mujoco"
 
-    def __init__(self, model: mujoco.MjModel, task: TaskSpec, index: ModelIndex, snapshot: Snapshot):
+    min_chunk = 8
+    """Fewest envs per worker: a smaller batch uses fewer workers (batch 1 runs inline). Handing a
+    chunk to a helper (submit, wake-up, result) costs ~25 us plus GIL hand-offs on a shared core;
+    against 8 env steps (~0.5 ms each on the trimmed model) that stays within a few percent."""
+
+    _SENSOR_SHAPES: tuple[tuple[int, ...], ...] = ((3,), (3,), (3,), (3, 3), (3,), (3,), (2,), (2,))
+    """Per-env shapes of the :class:`Sensors` fields, in field order."""
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        task: TaskSpec,
+        index: ModelIndex,
+        snapshot: Snapshot,
+        threads: int | None = None,
+    ):
         self.model = model
         self.task = task
         self.index = index
         self.setup = snapshot
         self.state_size = int(mujoco.mj_stateSize(model, _STATE_SPEC))
         self.physics_size = self.state_size + 7
+        self.threads = resolve_threads(threads)
         # A pool rather than threading.local: XLA runs callbacks on its own (non-Python) threads,
         # which get a fresh Python thread state per call, and freeing an MjData held in that
-        # state's thread-locals at PyGILState_Release segfaulted.
+        # state's thread-locals at PyGILState_Release segfaulted. Each chunk of a batch takes one
+        # MjData from here, so the pool grows to the most chunks ever in flight at once.
         self._pool: queue.SimpleQueue[mujoco.MjData] = queue.SimpleQueue()
+        # The calling (XLA) thread runs one chunk itself, so threads - 1 helpers. The executor
+        # starts its threads on first use and keeps them, so a step pays no thread start-up.
+        self._executor = (
+            concurrent.futures.ThreadPoolExecutor(self.threads - 1, thread_name_prefix="mujoco-physics")
+            if self.threads > 1
+            else None
+        )
 
     # ---- host side ------------------------------------------------------------------------
     @contextlib.contextmanager
@@ -450,19 +501,54 @@ class MujocoPhysics:
         finally:
             self._pool.put(data)
 
+    def chunks(self, n: int) -> list[tuple[int, int]]:
+        """The contiguous ``[lo, hi)`` index ranges a batch of ``n`` envs is split into: as many
+        as there are threads, but none smaller than :attr:`min_chunk` envs (one range at least)."""
+        k = max(1, min(self.threads, n // self.min_chunk))
+        return [(i * n // k, (i + 1) * n // k) for i in range(k)]
+
+    def _run_chunked(self, n: int, per_env: Callable[[mujoco.MjData, int], None]) -> None:
+        """Call ``per_env(data, b)`` for every ``b < n``: one chunk of :meth:`chunks` per worker,
+        each with its own MjData, the first chunk on the calling thread. ``per_env`` must write its
+        results only at index ``b`` of preallocated outputs, which makes the outcome independent
+        of how the batch was split."""
+
+        def run(lo: int, hi: int) -> None:
+            with self._data() as data:
+                for b in range(lo, hi):
+                    per_env(data, b)
+
+        (lo, hi), *rest = self.chunks(n)
+        if not rest or self._executor is None:
+            run(0, n)
+            return
+        futures = [self._executor.submit(run, a, z) for a, z in rest]
+        try:
+            run(lo, hi)
+        finally:
+            # Never return (or raise) while a helper may still be writing into the outputs.
+            concurrent.futures.wait(futures)
+        for f in futures:
+            f.result()  # re-raise a helper's exception
+
     def _host_sensors(self, data: mujoco.MjData) -> tuple[np.ndarray, ...]:
         return host_sensors(self.model, self.index, self.task.has_object, data)
 
-    def _host_reset(self, object_xy: np.ndarray):
-        with self._data() as data:
-            return self._host_reset_into(data, object_xy)
+    def _new_sensors(self, n: int) -> list[np.ndarray]:
+        return [np.empty((n, *s), np.float32) for s in self._SENSOR_SHAPES]
 
-    def _host_reset_into(self, data: mujoco.MjData, object_xy: np.ndarray):
+    def _write_sensors(self, data: mujoco.MjData, out: list[np.ndarray], b: int) -> None:
+        for arr, value in zip(out, self._host_sensors(data), strict=True):
+            arr[b] = value  # float64 -> float32, rounded as astype rounds
+
+    def _host_reset(self, object_xy: np.ndarray):
         xy = np.asarray(object_xy).reshape(-1, 2)
+        n = xy.shape[0]
         m, snap = self.model, self.setup
-        out_state = np.empty((xy.shape[0], self.physics_size))
-        out_sensors = [[] for _ in range(8)]
-        for b in range(xy.shape[0]):
+        out_state = np.empty((n, self.physics_size))
+        out_sensors = self._new_sensors(n)
+
+        def reset_one(data: mujoco.MjData, b: int) -> None:
             mujoco.mj_resetData(m, data)
             data.time = snap.time
             data.qpos[:] = snap.qpos
@@ -472,8 +558,9 @@ class MujocoPhysics:
                 data.qpos[a : a + 2] = xy[b].astype(np.float64)
             mujoco.mj_forward(m, data)
             self._save(data, out_state[b])
-            for i, s in enumerate(self._host_sensors(data)):
-                out_sensors[i].append(s)
+            self._write_sensors(data, out_sensors, b)
+
+        self._run_chunked(n, reset_one)
         return self._pack(np.shape(object_xy)[:-1], out_state, out_sensors)
 
     def _save(self, data: mujoco.MjData, out: np.ndarray) -> None:
@@ -483,21 +570,18 @@ class MujocoPhysics:
         out[self.state_size + 3 :] = data.xquat[g]
 
     def _host_step(self, bits: np.ndarray, action: np.ndarray):
-        with self._data() as data:
-            return self._host_step_into(data, bits, action)
-
-    def _host_step_into(self, data: mujoco.MjData, bits: np.ndarray, action: np.ndarray):
         lead = np.shape(action)[:-1]
         states = _bits_to_state(np.asarray(bits).reshape(-1, 2 * self.physics_size))
         actions = np.asarray(action, dtype=np.float32).reshape(-1, 4)
-        m, idx = self.model, self.index
+        n = states.shape[0]
+        m, idx, ns = self.model, self.index, self.state_size
         f = list(idx.finger_qpos_adr)
         act_qpos = list(idx.actuator_qpos_adr)
         out_state = np.empty_like(states)
-        out_sensors = [[] for _ in range(8)]
-        for b in range(states.shape[0]):
-            mujoco.mj_setState(m, data, states[b, : self.state_size], _STATE_SPEC)
-            ns = self.state_size
+        out_sensors = self._new_sensors(n)
+
+        def step_one(data: mujoco.MjData, b: int) -> None:
+            mujoco.mj_setState(m, data, states[b, :ns], _STATE_SPEC)
             mocap_pos, mocap_quat, ctrl = fetch_control(
                 np,
                 actions[b],
@@ -515,21 +599,33 @@ class MujocoPhysics:
                 data.qpos[f] = 0.0
                 mujoco.mj_forward(m, data)
             self._save(data, out_state[b])
-            for i, s in enumerate(self._host_sensors(data)):
-                out_sensors[i].append(s)
+            self._write_sensors(data, out_sensors, b)
+
+        self._run_chunked(n, step_one)
         return self._pack(lead, out_state, out_sensors)
 
-    def _pack(self, lead: tuple[int, ...], states: np.ndarray, sensors: list[list[np.ndarray]]):
+    def _host_sensors_of(self, bits: np.ndarray):
+        lead = np.shape(bits)[:-1]
+        states = _bits_to_state(np.asarray(bits).reshape(-1, 2 * self.physics_size))
+        n = states.shape[0]
+        out_sensors = self._new_sensors(n)
+
+        def sensors_one(data: mujoco.MjData, b: int) -> None:
+            mujoco.mj_setState(self.model, data, states[b, : self.state_size], _STATE_SPEC)
+            mujoco.mj_forward(self.model, data)
+            self._write_sensors(data, out_sensors, b)
+
+        self._run_chunked(n, sensors_one)
+        return tuple(s.reshape(*lead, *s.shape[1:]) for s in out_sensors)
+
+    def _pack(self, lead: tuple[int, ...], states: np.ndarray, sensors: list[np.ndarray]):
         bits = _state_to_bits(states).reshape(*lead, 2 * self.physics_size)
-        arrays = [np.stack(s).astype(np.float32).reshape(*lead, *s[0].shape) for s in sensors]
-        return (bits, *arrays)
+        return (bits, *[s.reshape(*lead, *s.shape[1:]) for s in sensors])
 
     def _result_shapes(self, lead: tuple[int, ...]):
-        f32 = jnp.float32
-        shapes = [(3,), (3,), (3,), (3, 3), (3,), (3,), (2,), (2,)]
         return (
             jax.ShapeDtypeStruct((*lead, 2 * self.physics_size), jnp.uint32),
-            *[jax.ShapeDtypeStruct((*lead, *s), f32) for s in shapes],
+            *[jax.ShapeDtypeStruct((*lead, *s), jnp.float32) for s in self._SENSOR_SHAPES],
         )
 
     # ---- jax side ---------------------------------------------------------------------------
@@ -571,18 +667,6 @@ class MujocoPhysics:
             vmap_method="expand_dims",
         )
         return snapshot, Sensors(*out)
-
-    def _host_sensors_of(self, bits: np.ndarray):
-        lead = np.shape(bits)[:-1]
-        states = _bits_to_state(np.asarray(bits).reshape(-1, 2 * self.physics_size))
-        sensors = [[] for _ in range(8)]
-        with self._data() as data:
-            for b in range(states.shape[0]):
-                mujoco.mj_setState(self.model, data, states[b, : self.state_size], _STATE_SPEC)
-                mujoco.mj_forward(self.model, data)
-                for i, v in enumerate(self._host_sensors(data)):
-                    sensors[i].append(v)
-        return tuple(np.stack(v).astype(np.float32).reshape(*lead, *v[0].shape) for v in sensors)
 
     def to_mjdata(self, physics: Any) -> mujoco.MjData:
         """A fresh MjData holding this state, with a forward pass (for rendering / inspection)."""

@@ -109,6 +109,10 @@ class TrainConfig:
     """Override of the Fetch XML's Newton iterations (100); see BENCHMARKS.md for the cost in parity."""
     ls_iterations: int | None = None
     """Override of the Fetch XML's line-search iterations (50)."""
+    threads: int | None = None
+    """mujoco backend only: CPU threads the env batch is stepped on (None: every core this process
+    may use; 1: one). Changes speed, never a number, so it is not part of a run's identity
+    (grid config hash) and a run may resume with another value."""
     total_steps: int = 500_000
     """Env steps per seed."""
     num_envs: int = 16
@@ -193,6 +197,8 @@ class TrainConfig:
         ):
             if getattr(self, name) <= 0:
                 problems.append(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.threads is not None and self.threads < 1:
+            problems.append(f"threads must be None (all cores) or >= 1, got {self.threads}")
         if self.warmup_steps < 0:
             problems.append(f"warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.utd <= 0:

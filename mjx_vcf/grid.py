@@ -59,8 +59,9 @@ STAND_IN_PROVIDERS = ("geometric", "oracle")
 
 # Fields that do not change what a cell computes: a finished cell stays finished when they change.
 # `devices` only places the same computation on more GPUs (results agree to float tolerance), so a
-# cell may resume on a machine with another GPU count.
-_UNHASHED = ("out_dir", "progress", "tensorboard", "keep_checkpoints", "devices")
+# cell may resume on a machine with another GPU count. `threads` only splits the mujoco backend's
+# env batch over CPU threads (results identical to the bit), so a cell may resume on another CPU.
+_UNHASHED = ("out_dir", "progress", "tensorboard", "keep_checkpoints", "devices", "threads")
 
 _SPEC_KEYS = {
     "name": "grid name (default: the YAML file's stem)",

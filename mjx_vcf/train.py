@@ -427,6 +427,7 @@ class Program:
             collision=first.collision,
             solver_iterations=first.solver_iterations,
             ls_iterations=first.ls_iterations,
+            threads=first.threads,
             max_worlds=max_worlds(configs, mesh),
         )
         if self.env.max_episode_steps != HORIZON:

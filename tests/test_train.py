@@ -316,6 +316,23 @@ def test_checkpoint_resume_reproduces_the_uninterrupted_run(tiny_run, tmp_path):
     assert _train_rows(part_dir) == _train_rows(full_dir)
 
 
+def test_resume_with_another_thread_count_reproduces_the_uninterrupted_run(tiny_run, tmp_path, monkeypatch):
+    """The first half on one thread, the resumed half with the env batch split three ways: every
+    logged number equals the uninterrupted run's (which ran on the default thread count)."""
+    from envs.physics import MujocoPhysics
+    from mjx_vcf.train import Trainer
+
+    monkeypatch.setattr(MujocoPhysics, "min_chunk", 1)  # split even these 4- and 8-env batches
+    full_dir, _ = tiny_run
+    part_dir = str(tmp_path / "part")
+    Trainer(tiny_config(part_dir, total_steps=400, threads=1), part_dir).run()
+    Trainer(tiny_config(part_dir, threads=3), part_dir).run(resume=True)
+    with open(os.path.join(part_dir, "metrics.jsonl")) as f:
+        assert sum('"event": "resume"' in line for line in f) == 1
+    assert _eval_rows(part_dir) == _eval_rows(full_dir)
+    assert _train_rows(part_dir) == _train_rows(full_dir)
+
+
 # -- packed programs: several methods stepping one env batch ----------------------------------------
 
 
