@@ -47,10 +47,12 @@ def throughput(env, batch: int, steps: int) -> dict[str, float]:
     out = block(run(states, actions))
     t_first = time.perf_counter() - t0
     times = []
+    c0 = time.process_time()
     for _ in range(3):
         t0 = time.perf_counter()
         out = block(run(out[0], actions))
         times.append(time.perf_counter() - t0)
+    cpu_s = time.process_time() - c0  # all of this process's threads: how many cores it really got
     t = float(np.median(times))
     overflow = getattr(env.physics, "overflowed", None)  # warp: contact/constraint buffers overflowed
     return {
@@ -63,6 +65,7 @@ def throughput(env, batch: int, steps: int) -> dict[str, float]:
         "seconds": t,
         "env_steps_per_s": batch * steps / t,
         "ms_per_vector_step": 1e3 * t / steps,
+        "cpu_per_wall": cpu_s / sum(times),
     }
 
 
