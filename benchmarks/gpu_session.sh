@@ -85,6 +85,10 @@ for part in ${1//,/ }; do
     verifierwarp)  # the batched verifier on warp
       job verifierwarp 100 240 python3 benchmarks/verifier_bench.py --backend warp --totals 16,1024,16384 \
         --repeats 2 --out "$OUT/vwarp" ;;
+    threads)  # the threaded C-MuJoCo backend on the host's cores (compare with mjxenv / warpenv)
+      job threads 60 240 python3 benchmarks/thread_bench.py --tasks "${THREAD_TASKS:-FetchPush}" \
+        --collisions "${THREAD_COLLISIONS:-trimmed}" --batches "${THREAD_BATCHES:-64,1536}" \
+        --threads "${THREAD_COUNTS:-1,4,16}" --steps 3 --out "$OUT/threads" ;;
     *) echo "[session] unknown part $part" ;;
   esac
 done
