@@ -37,7 +37,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from gymnasium_robotics.core import GoalEnv
 
-from envs.base import EnvConfig, FetchEnv, State
+from envs.base import EnvConfig, FetchEnv, State, resolve_backend
 from envs.render import Renderer, take
 
 DEFAULT_SIZE = 480
@@ -322,6 +322,8 @@ class FetchVectorEnv(_FetchGymBase, VectorEnv):
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if resolve_backend(backend) == "warp":  # Warp's shared contact buffer holds the whole batch
+            config.setdefault("max_worlds", num_envs)
         self._setup(task, render_mode, width, height, camera, obs_dtype, backend, collision, config)
         self.num_envs = num_envs
         self.max_episode_steps = int(max_episode_steps or self.fetch.max_episode_steps)
