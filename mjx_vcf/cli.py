@@ -10,10 +10,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 from typing import Any, NoReturn
 
 from mjx_vcf.config import ConfigError, TrainConfig
+from mjx_vcf.runlog import clear_logs
 
 
 class UserError(Exception):
@@ -55,6 +57,33 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig.for_method(args.method, **overrides).validate()
 
 
+def _claim_run_dir(run_dir: str, overwrite: bool) -> None:
+    """Make ``run_dir`` safe to start a fresh run in.
+
+    A fresh run appends to ``metrics.jsonl``/``eval.csv`` and leaves older checkpoints in place
+    (which would then win at ``eval`` and ``--resume``), so a directory that already holds files is
+    refused: its run is resumed with ``--resume``, replaced with ``--overwrite`` (which deletes
+    only what a run writes: config, logs, checkpoints), or another directory is chosen."""
+    from mjx_vcf import checkpoint
+
+    if not os.path.isdir(run_dir) or not os.listdir(run_dir):
+        return
+    if not overwrite:
+        entries = sorted(os.listdir(run_dir))
+        held = "a run" if "config.json" in entries else f"{len(entries)} file(s)"
+        listed = ", ".join(entries[:4]) + (", ..." if len(entries) > 4 else "")
+        resume = f"resume it with `mjx-vcf train --resume {run_dir}`, " if "config.json" in entries else ""
+        raise UserError(
+            f"--out {run_dir} already holds {held} ({listed}); {resume}pass --overwrite to replace it, "
+            "or choose another --out"
+        )
+    clear_logs(run_dir)
+    for name in ("config.json", "config.json.tmp"):
+        if os.path.exists(os.path.join(run_dir, name)):
+            os.remove(os.path.join(run_dir, name))
+    shutil.rmtree(os.path.join(run_dir, checkpoint.CHECKPOINT_DIR), ignore_errors=True)
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from mjx_vcf.train import Trainer
 
@@ -73,6 +102,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         summary = trainer.run(resume=True)
     else:
         config = _train_config(args)
+        _claim_run_dir(config.out_dir, args.overwrite)
         summary = Trainer(config, config.out_dir).run(resume=False)
     print(json.dumps(summary, indent=2))
     return 0
@@ -99,6 +129,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.backend:
         overrides["backend"] = args.backend
     config = TrainConfig.for_method("her", **overrides).validate()
+    _claim_run_dir(config.out_dir, args.overwrite)
     print(
         f"[demo] SAC+HER on {config.env}, seeds {list(config.seeds)}, {config.total_steps:,} steps/seed -> {config.out_dir}",
         flush=True,
@@ -207,6 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the embedded default job: SAC+HER on FetchReach, 3 seeds, 20k steps")
     d.add_argument("--out", help="run directory (default runs/demo)")
     d.add_argument("--backend", help="auto | mjx | warp | mujoco")
+    d.add_argument("--overwrite", action="store_true", help="replace a run already in the directory")
     d.set_defaults(func=cmd_demo)
 
     t = sub.add_parser("train", help="train one (env, method) on all its seeds in one program")
@@ -224,6 +256,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--collision", help="trimmed | original")
     t.add_argument("--out", help="run directory")
     t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its newest checkpoint")
+    t.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the run already in --out (its config, logs and checkpoints are deleted)",
+    )
     t.add_argument(
         "--set", action="append", metavar="KEY=VALUE", help="override any config field, e.g. sac.gamma=0.95"
     )

@@ -29,7 +29,6 @@ import hashlib
 import json
 import os
 import platform
-import shutil
 import signal
 import subprocess
 import sys
@@ -43,7 +42,7 @@ import yaml
 
 from mjx_vcf.cli import UserError, parse_set
 from mjx_vcf.config import ConfigError
-from mjx_vcf.runlog import format_seconds
+from mjx_vcf.runlog import clear_logs, format_seconds
 
 GRID_FILE = "grid.json"
 """The grid's plan (spec + every cell), written by ``mjx-vcf grid``; all the report needs to start."""
@@ -560,13 +559,10 @@ def write_plan(spec: GridSpec, cells: Sequence[Cell], out_dir: str) -> str:
 
 def _clear_logs(run_dir: str) -> None:
     """Start a cell afresh: drop logs of an attempt that never reached a checkpoint (appending to
-    them would duplicate evaluation steps). Only files the trainer itself writes are removed."""
-    for name in ("metrics.jsonl", "eval.csv", "summary.json", "learning_curve.png", ERROR_FILE):
-        path = os.path.join(run_dir, name)
-        if os.path.exists(path):
-            os.remove(path)
-    if os.path.isdir(os.path.join(run_dir, "tb")):
-        shutil.rmtree(os.path.join(run_dir, "tb"))
+    them would duplicate evaluation steps). Only files the trainer (or the grid) writes are removed."""
+    clear_logs(run_dir)
+    if os.path.exists(os.path.join(run_dir, ERROR_FILE)):
+        os.remove(os.path.join(run_dir, ERROR_FILE))
 
 
 def _machine() -> dict[str, Any]:

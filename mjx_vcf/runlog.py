@@ -9,12 +9,29 @@ import csv
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
+
+LOG_FILES = ("metrics.jsonl", "eval.csv", "summary.json", "learning_curve.png")
+"""The files a run's logging writes into its directory (besides ``config.json``, its checkpoints
+and ``tb/``); :func:`clear_logs` removes exactly these, never a file the trainer did not write."""
+TB_DIR = "tb"
+
+
+def clear_logs(run_dir: str) -> None:
+    """Start a run directory's logs afresh: appending to an earlier attempt's logs would mix two
+    runs' records (duplicate evaluation steps)."""
+    for name in LOG_FILES:
+        path = os.path.join(run_dir, name)
+        if os.path.exists(path):
+            os.remove(path)
+    if os.path.isdir(os.path.join(run_dir, TB_DIR)):
+        shutil.rmtree(os.path.join(run_dir, TB_DIR))
 
 
 def _jsonable(value: Any) -> Any:
@@ -47,7 +64,7 @@ class RunLogger:
             try:
                 from tensorboardX import SummaryWriter
 
-                self._tb = SummaryWriter(os.path.join(run_dir, "tb"))
+                self._tb = SummaryWriter(os.path.join(run_dir, TB_DIR))
             except ImportError:  # pragma: no cover - optional
                 self._tb = None
         self._t0 = time.time()
