@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import types
 import typing
 from collections.abc import Callable
@@ -21,6 +22,35 @@ from mjx_vcf.replay.sampling import SamplerConfig, sampler_for_method
 
 class ConfigError(ValueError):
     """A user-facing configuration problem (printed without a traceback by the CLI)."""
+
+
+INT32_MAX = 2**31 - 1
+"""Step counters, indices and step-count constants live in int32 on the device: a larger integer
+would fail only when the training program is traced (or wrap)."""
+SEED_LIMIT = 2**31
+"""Seeds are non-negative and below this: ``jax.random.PRNGKey`` maps larger and negative ints
+onto the same keys as smaller ones (2**32 and 2**40 both give key [0, 0]), and derived keys add
+offsets below 2**31 to a seed."""
+
+
+def numeric_problems(obj: Any, prefix: str = "") -> list[str]:
+    """Every number of a config dataclass (nested ones and tuples included) that no field can
+    mean: NaN or inf floats, integers beyond int32. Comparisons with NaN are all False, so range
+    checks written as ``x <= 0`` let NaN through; this catches it for every field at once."""
+    out = []
+    for f in dataclasses.fields(obj):
+        value, name = getattr(obj, f.name), prefix + f.name
+        if dataclasses.is_dataclass(value):
+            out += numeric_problems(value, name + ".")
+            continue
+        for v in value if isinstance(value, tuple) else (value,):
+            if isinstance(v, bool):
+                continue
+            if isinstance(v, float) and not math.isfinite(v):
+                out.append(f"{name} must be a finite number, got {v}")
+            elif isinstance(v, int) and not -INT32_MAX <= v <= INT32_MAX:
+                out.append(f"{name} {v:,} is out of range (at most {INT32_MAX:,}: a 32-bit device integer)")
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,10 +202,11 @@ class TrainConfig:
         return apply_overrides(base, overrides) if overrides else base
 
     def validate(self) -> TrainConfig:
-        """Raise ConfigError on the first invalid value; returns self for chaining."""
+        """Raise ConfigError naming every invalid value (one '; '-separated line); returns self
+        for chaining."""
         from envs.tasks import TASKS
 
-        problems = []
+        problems = numeric_problems(self)
         if self.env not in TASKS:
             problems.append(f"env {self.env!r} unknown; valid: {', '.join(TASKS)}")
         if self.method not in METHODS:
@@ -203,7 +234,9 @@ class TrainConfig:
             problems.append(f"warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.utd <= 0:
             problems.append(f"utd must be > 0, got {self.utd}")
-        elif abs(self.num_envs * self.utd - round(self.num_envs * self.utd)) > 1e-9:
+        elif (
+            math.isfinite(self.utd) and abs(self.num_envs * self.utd - round(self.num_envs * self.utd)) > 1e-9
+        ):
             problems.append(
                 f"num_envs * utd must be a whole number of updates per vector step, got {self.num_envs * self.utd}"
             )
@@ -211,6 +244,13 @@ class TrainConfig:
             problems.append("seeds must not be empty")
         if len(set(self.seeds)) != len(self.seeds):
             problems.append(f"seeds must be distinct, got {self.seeds}")
+        if any(not 0 <= s < SEED_LIMIT for s in self.seeds):
+            problems.append(f"seeds must be in [0, {SEED_LIMIT:,}), got {self.seeds}")
+        for name in ("solver_iterations", "ls_iterations"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                # 0 or fewer solver iterations leave the constraints unsolved: MuJoCo then resets
+                # the unstable simulation every step and the run "succeeds" on garbage physics.
+                problems.append(f"{name} must be None (the model's own) or >= 1, got {getattr(self, name)}")
         if self.devices is not None and self.devices < 0:
             problems.append(
                 f"devices must be None (one device), 0 (all) or a device count, got {self.devices}"
@@ -239,6 +279,13 @@ class TrainConfig:
             problems.append(f"sac.td_reduce must be 'mean' or 'max', got {self.sac.td_reduce!r}")
         if self.her.strategy not in HER_STRATEGIES:
             problems.append(f"her.strategy {self.her.strategy!r} unknown; valid: {', '.join(HER_STRATEGIES)}")
+        elif self.her.strategy != "none" and self.her.k < 1:
+            problems.append(
+                f"her.k must be >= 1 with her.strategy {self.her.strategy!r} (k=0 relabels nothing; "
+                f"use her.strategy=none for no relabelling), got {self.her.k}"
+            )
+        if self.cf.goal_reach <= 0:
+            problems.append(f"cf.goal_reach must be > 0 (metres towards the goal), got {self.cf.goal_reach}")
         if self.norm_clip <= 0 or self.obs_clip <= 0:
             problems.append("norm_clip and obs_clip must be > 0")
         if self.localizer not in LOCALIZERS:
@@ -277,7 +324,8 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+        # allow_nan=False: a bare NaN is not JSON (validate() rejects non-finite values first).
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True, allow_nan=False)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
@@ -396,10 +444,15 @@ def _coerce(tp: Any, value: Any, name: str) -> Any:
                 f = float(value)
             except ValueError:
                 raise ConfigError(f"{name}: expected an integer, got {value!r}") from None
-            if f != int(f):
+            if not math.isfinite(f) or f != int(f):
                 raise ConfigError(f"{name}: expected an integer, got {value!r}")
             return int(f)
-        return int(value)
+        if isinstance(value, float) and (not math.isfinite(value) or value != int(value)):
+            raise ConfigError(f"{name}: expected an integer, got {value!r}")
+        try:
+            return int(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{name}: expected an integer, got {value!r}") from None
     if tp is float:
         try:
             return float(value)
@@ -434,19 +487,29 @@ def _override(obj: Any, overrides: dict[str, Any], prefix: str) -> Any:
     known = {f.name for f in dataclasses.fields(obj)}
     nested: dict[str, dict[str, Any]] = {}
     changes: dict[str, Any] = {}
+    problems: list[str] = []  # every bad override, not just the first: one line names them all
     for key, value in overrides.items():
         head, _, rest = key.partition(".")
         if head not in known:
-            raise ConfigError(f"unknown field {prefix}{key}" if prefix else f"unknown config field {key!r}")
-        if rest:
+            problems.append(f"unknown field {prefix}{key}" if prefix else f"unknown config field {key!r}")
+        elif rest:
             nested.setdefault(head, {})[rest] = value
         else:
-            changes[head] = _coerce(hints[head], value, prefix + head)
+            try:
+                changes[head] = _coerce(hints[head], value, prefix + head)
+            except ConfigError as e:
+                problems.append(str(e))
     for head, sub in nested.items():
         current = changes.get(head, getattr(obj, head))
         if not dataclasses.is_dataclass(current):
-            raise ConfigError(f"{prefix}{head} has no fields to set")
-        changes[head] = _override(current, sub, f"{prefix}{head}.")
+            problems.append(f"{prefix}{head} has no fields to set")
+            continue
+        try:
+            changes[head] = _override(current, sub, f"{prefix}{head}.")
+        except ConfigError as e:
+            problems.append(str(e))
+    if problems:
+        raise ConfigError("; ".join(problems))
     try:
         return dataclasses.replace(obj, **changes)
     except ValueError as e:

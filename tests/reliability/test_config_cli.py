@@ -74,6 +74,69 @@ CASES = {
 }
 
 
+# Non-finite and nonsense numbers (issue 21, item 3): comparisons with NaN are all False, so
+# checks like ``lr <= 0`` used to let NaN and inf through to a failure minutes later, or none.
+NONFINITE = {
+    "sac.actor_lr=nan": "sac.actor_lr must be a finite number, got nan",
+    "sac.critic_lr=inf": "sac.critic_lr must be a finite number, got inf",
+    "sac.alpha_lr=-inf": "sac.alpha_lr must be a finite number, got -inf",
+    "sac.init_alpha=nan": "sac.init_alpha must be a finite number, got nan",
+    "sac.target_entropy=inf": "sac.target_entropy must be a finite number, got inf",
+    "norm_clip=nan": "norm_clip must be a finite number, got nan",
+    "obs_clip=inf": "obs_clip must be a finite number, got inf",
+    "vlm.timeout_s=nan": "vlm.timeout_s must be a finite number, got nan",
+    "vlm.budget_usd=inf": "vlm.budget_usd must be a finite number, got inf",
+    "vlm.per_call_cap_usd=nan": "vlm.per_call_cap_usd must be a finite number, got nan",
+    "sampler.alpha=inf": "sampler.alpha must be a finite number, got inf",
+    "her.k=0": "her.k must be >= 1 with her.strategy 'future'",
+    "solver_iterations=-1": "solver_iterations must be None (the model's own) or >= 1, got -1",
+    "ls_iterations=0": "ls_iterations must be None (the model's own) or >= 1, got 0",
+    "utd=nan": "utd must be a finite number, got nan",
+    "total_steps=inf": "total_steps: expected an integer, got 'inf'",
+    "warmup_steps=99999999999": "warmup_steps 99,999,999,999 is out of range (at most 2,147,483,647",
+    "seeds=1,4294967296": "seeds must be in [0, 2,147,483,648)",
+    "cf.goal_reach=0": "cf.goal_reach must be > 0",
+}
+
+
+@pytest.mark.parametrize("setting", list(NONFINITE))
+def test_nonfinite_or_nonsense_number_is_one_line_exit_2(setting, capsys):
+    from mjx_vcf.cli import main
+
+    rc = main([*TINY, "--set", setting])
+    out, err = capsys.readouterr()
+    lines = err.strip().splitlines()
+    assert rc == 2 and out == "" and len(lines) == 1 and lines[0].startswith("mjx-vcf: error: "), err
+    assert NONFINITE[setting] in lines[0], lines[0]
+
+
+def test_every_bad_number_is_named_in_one_line(capsys):
+    """All problems together, those of --set parsing and those of validation each in one line."""
+    from mjx_vcf.cli import main
+
+    bad = ["sac.actor_lr=nan", "vlm.timeout_s=inf", "her.k=0", "solver_iterations=-1"]
+    assert main([*TINY, "--utd", "nan", *(a for s in bad for a in ("--set", s))]) == 2
+    line = capsys.readouterr().err.strip()
+    for text in ("utd must be a finite", "sac.actor_lr must be", "vlm.timeout_s must be", "her.k must be"):
+        assert text in line, line
+    assert "solver_iterations must be" in line
+    assert main([*TINY, "--set", "sac.gama=1", "--set", "sac.gamma=x", "--set", "her.k=1.5"]) == 2
+    line = capsys.readouterr().err.strip()
+    assert "unknown field sac.gama" in line and "sac.gamma: expected a number" in line, line
+    assert "her.k: expected an integer, got '1.5'" in line, line
+
+
+def test_config_json_is_always_valid_json():
+    """A non-finite value that got past validate() would be written as a bare NaN (not JSON)."""
+    import dataclasses
+
+    from mjx_vcf.config import SACConfig, TrainConfig
+
+    config = dataclasses.replace(TrainConfig(), sac=SACConfig(actor_lr=float("nan")))
+    with pytest.raises(ValueError, match="not JSON compliant"):
+        config.to_json()
+
+
 @pytest.mark.parametrize("case", list(CASES))
 def test_invalid_value_is_one_line_exit_2(case, capsys, monkeypatch):
     from mjx_vcf.cli import main
