@@ -737,6 +737,15 @@ class Trainer:
         self.total_rounds = max(1, math.ceil(config.total_steps / p.steps_per_round))
         evals_per_ckpt = max(1, round(config.checkpoint_every / (self.rounds_per_eval * p.steps_per_round)))
         self.rounds_per_ckpt = evals_per_ckpt * self.rounds_per_eval
+        if not self._learns():
+            print(
+                f"[train] warning: no gradient update will happen in {', '.join(run_dirs)}: the warm-up "
+                f"of random actions ({config.warmup_steps:,} env steps/seed, and at least the first "
+                f"round of {p.steps_per_round:,}) covers the whole run "
+                f"({self.total_rounds * p.steps_per_round:,} env steps/seed); lower --warmup or raise --steps",
+                file=sys.stderr,
+                flush=True,
+            )
         # Compiled ahead of time per chunk length, so chunk times (and SPS) never include compiling.
         self._executables: dict[int, Any] = {}
         self.compile_s = 0.0
@@ -744,6 +753,13 @@ class Trainer:
         self._save_s: float | None = None
         self.stopped_at_deadline = False
         """The last :meth:`run` stopped early at its ``deadline`` (checkpointed, no summary)."""
+
+    def _learns(self) -> bool:
+        """Whether any vector step of the run updates the learners: one must start at or after
+        the warm-up, in a round after the first (``Program._round``'s ``learn``)."""
+        p = self.program
+        last_start = self.total_rounds * p.steps_per_round - p.num_envs  # env steps before the last step
+        return max(p.warmup_steps, p.steps_per_round) <= last_start
 
     def _kept(self) -> str:
         """Which checkpoint a stopped run leaves to resume from (for error messages)."""

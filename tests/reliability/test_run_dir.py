@@ -94,3 +94,24 @@ def test_overwrite_replaces_the_old_run_entirely(tmp_path, capsys):
     assert json.loads((run_dir / "summary.json").read_text())["env_steps_per_seed"] == 200
     assert (run_dir / "eval.csv").read_text().count("\n") == 1 + 3  # header + 3 evaluations x 1 seed
     assert (run_dir / "mine.txt").exists()  # only what a run writes is deleted
+
+
+def test_a_run_the_warm_up_covers_warns_before_training(tmp_path, capsys):
+    """The default warm-up (10k steps) outlasts e.g. ``--steps 2000``: such a run used to do zero
+    updates and exit 0 in silence. Building the trainer (no compile) now warns on stderr."""
+    from mjx_vcf.train import Trainer
+    from tests.reliability.conftest import rel_config
+
+    cases = {  # (total_steps, warmup_steps) -> warned; 2 envs: a round is 100 env steps per seed
+        (200, 200): True,  # the last vector step starts at 198 < 200
+        (200, 10_000): True,
+        (100, 0): True,  # the first round never learns (its replay is still empty)
+        (200, 198): False,
+        (800, 100): False,  # the suite's tiny run
+    }
+    for (total, warmup), warned in cases.items():
+        Trainer(rel_config(tmp_path / "run", total_steps=total, warmup_steps=warmup))
+        err = capsys.readouterr().err
+        assert ("no gradient update will happen" in err) == warned, (total, warmup, err)
+        if warned:
+            assert len(err.strip().splitlines()) == 1 and "lower --warmup or raise --steps" in err
