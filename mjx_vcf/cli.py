@@ -78,9 +78,8 @@ def _claim_run_dir(run_dir: str, overwrite: bool) -> None:
             "or choose another --out"
         )
     clear_logs(run_dir)
-    for name in ("config.json", "config.json.tmp"):
-        if os.path.exists(os.path.join(run_dir, name)):
-            os.remove(os.path.join(run_dir, name))
+    if os.path.exists(os.path.join(run_dir, "config.json")):
+        os.remove(os.path.join(run_dir, "config.json"))
     shutil.rmtree(os.path.join(run_dir, checkpoint.CHECKPOINT_DIR), ignore_errors=True)
 
 

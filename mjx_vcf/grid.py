@@ -42,7 +42,7 @@ import yaml
 
 from mjx_vcf.cli import UserError, parse_set
 from mjx_vcf.config import ConfigError
-from mjx_vcf.runlog import clear_logs, format_seconds
+from mjx_vcf.runlog import clear_logs, format_seconds, read_summary, write_json_atomic, write_text_atomic
 
 GRID_FILE = "grid.json"
 """The grid's plan (spec + every cell), written by ``mjx-vcf grid``; all the report needs to start."""
@@ -495,12 +495,14 @@ def cell_status(run_dir: str, expected_hash: str, reason: str = "") -> CellStatu
     stored = config_hash(_read_json(cfg_path))
     if stored != expected_hash:
         return CellStatus("changed", f"stored config {stored} != spec {expected_hash}")
-    if os.path.exists(os.path.join(run_dir, "summary.json")):
+    if read_summary(run_dir) is not None:
         return CellStatus("done")
     if os.path.exists(os.path.join(run_dir, ERROR_FILE)):
         with open(os.path.join(run_dir, ERROR_FILE)) as f:
             first = f.readline().strip()
         return CellStatus("failed", first)
+    if os.path.exists(os.path.join(run_dir, "summary.json")):  # torn or foreign: resuming rewrites it
+        return CellStatus("partial", "summary.json is unreadable; rerun the grid to resume and rewrite it")
     return CellStatus("partial")
 
 
@@ -509,13 +511,6 @@ def load_grid(out_dir: str) -> dict[str, Any]:
     if not os.path.exists(path):
         raise UserError(f"{out_dir}: no {GRID_FILE} there (run `mjx-vcf grid SPEC --out {out_dir}` first)")
     return _read_json(path)
-
-
-def _write_json_atomic(path: str, data: Any) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=2)
-    os.replace(tmp, path)
 
 
 def _reference_data(spec: GridSpec) -> dict[str, Any] | None:
@@ -548,7 +543,7 @@ def write_plan(spec: GridSpec, cells: Sequence[Cell], out_dir: str) -> str:
         "cells": [c.to_json() for c in cells],
     }
     path = os.path.join(out_dir, GRID_FILE)
-    _write_json_atomic(path, data)
+    write_json_atomic(path, data)
     return path
 
 
@@ -646,9 +641,8 @@ def run_pack(
         if error is None and os.path.exists(os.path.join(d, ERROR_FILE)):
             os.remove(os.path.join(d, ERROR_FILE))
         elif error is not None:
-            with open(os.path.join(d, ERROR_FILE), "w") as f:
-                f.write(error)
-        _write_json_atomic(os.path.join(d, RUNS_FILE), [*read_runs(d), record])
+            write_text_atomic(os.path.join(d, ERROR_FILE), error)
+        write_json_atomic(os.path.join(d, RUNS_FILE), [*read_runs(d), record])
     return [dict(record) for _ in run_dirs]
 
 

@@ -17,6 +17,7 @@ import argparse
 import csv
 import dataclasses
 import datetime
+import io
 import json
 import math
 import os
@@ -28,7 +29,15 @@ import yaml
 
 from mjx_vcf.cli import UserError
 from mjx_vcf.grid import NOT_RUN_VLM, cell_status, format_steps, load_grid, read_runs
-from mjx_vcf.runlog import metrics_rows, read_evals, read_train
+from mjx_vcf.runlog import (
+    atomic_path,
+    metrics_rows,
+    read_evals,
+    read_summary,
+    read_train,
+    write_json_atomic,
+    write_text_atomic,
+)
 
 CONFIDENCE = 0.95
 PROBE_VARIANT_ORDER = ("NARRATIVE", "ACTION", "ACHIEVED_GOAL", "ALL")
@@ -234,10 +243,8 @@ def load_cell(out_dir: str, cell: Mapping[str, Any]) -> CellResult:
     res.machine = _machine(run_dir, start)
     res.backend = start.get("backend") if start else None
     res.device = start.get("device") if start else None
-    summary_path = os.path.join(run_dir, "summary.json")
-    if st.status == "done":
-        with open(summary_path) as f:
-            summary = json.load(f)
+    summary = read_summary(run_dir) if st.status == "done" else None
+    if summary is not None:  # cell_status validated it; None only if it changed since
         res.wall_s = summary.get("wall_s")
         res.packed_with = summary.get("packed_with")
         # Older runs stored their first chunk's time including compilation under another name.
@@ -316,11 +323,12 @@ def cell_row(r: CellResult, seeds: Sequence[int]) -> dict[str, Any]:
 
 
 def write_cells_csv(path: str, rows: Sequence[Mapping[str, Any]]) -> str:
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["env"])
-        w.writeheader()
-        for row in rows:
-            w.writerow({k: "" if v is None else v for k, v in row.items()})
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]) if rows else ["env"])
+    w.writeheader()
+    for row in rows:
+        w.writerow({k: "" if v is None else v for k, v in row.items()})
+    write_text_atomic(path, buf.getvalue(), newline="")
     return path
 
 
@@ -426,8 +434,12 @@ def find_probe_runs(dirs: Sequence[str]) -> tuple[list[ProbeRun], list[str]]:
         for dirpath, _dirnames, filenames in sorted(os.walk(root)):
             if "summary.json" not in filenames:
                 continue
-            with open(os.path.join(dirpath, "summary.json")) as f:
-                data = json.load(f)
+            try:
+                with open(os.path.join(dirpath, "summary.json")) as f:
+                    data = json.load(f)
+            except (OSError, ValueError) as e:
+                notes.append(f"{dirpath}: summary.json is unreadable ({e}; skipped)")
+                continue
             row = data.get("row") if isinstance(data, dict) else None
             if not isinstance(row, dict) or "variant" not in row:
                 continue  # some other summary.json (e.g. a training run's)
@@ -550,8 +562,10 @@ def _pyplot():
 
 def _save(fig: Any, stem: str) -> list[str]:
     paths = [f"{stem}.png", f"{stem}.pdf"]
-    fig.savefig(paths[0], dpi=150)
-    fig.savefig(paths[1])
+    with atomic_path(paths[0]) as tmp:
+        fig.savefig(tmp, dpi=150)
+    with atomic_path(paths[1]) as tmp:
+        fig.savefig(tmp)
     return paths
 
 
@@ -1092,13 +1106,11 @@ def build_report(
         "paper_comparison": comparisons,
         "table1": {k: v for k, v in table1.items() if k != "markdown"},
     }
-    with open(os.path.join(out_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+    write_json_atomic(os.path.join(out_dir, "summary.json"), summary)
     paths["summary_json"] = os.path.join(out_dir, "summary.json")
     md = _results_md(out_dir, grid, results, comparisons, averages, table1, reference, channels)
     paths["results_md"] = os.path.join(out_dir, "RESULTS.md")
-    with open(paths["results_md"], "w") as f:
-        f.write(md)
+    write_text_atomic(paths["results_md"], md)
     return paths
 
 

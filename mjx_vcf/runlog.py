@@ -5,6 +5,7 @@ The host loop hands over plain dicts of numbers; nothing here touches JAX.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -32,6 +33,55 @@ def clear_logs(run_dir: str) -> None:
             os.remove(path)
     if os.path.isdir(os.path.join(run_dir, TB_DIR)):
         shutil.rmtree(os.path.join(run_dir, TB_DIR))
+
+
+def _tmp_path(path: str) -> str:
+    """A temporary name beside ``path`` that keeps its extension (matplotlib picks the format from
+    it) and is unique to this process (grid shards may write the same file at once)."""
+    base, ext = os.path.splitext(path)
+    return f"{base}.tmp{os.getpid()}{ext}"
+
+
+@contextlib.contextmanager
+def atomic_path(path: str) -> Iterator[str]:
+    """Yield a temporary path to write ``path``'s new content to; it replaces ``path`` in one
+    rename when the block succeeds (and is removed when it fails). A kill mid-write thus leaves the
+    previous file or none, never a torn one that a reader would take for a finished file (the
+    grid counts a cell with a ``summary.json`` as done)."""
+    tmp = _tmp_path(path)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def write_text_atomic(path: str, text: str, newline: str | None = None) -> None:
+    """Write ``path`` whole or not at all (see :func:`atomic_path`), flushed to disk first."""
+    with atomic_path(path) as tmp, open(tmp, "w", newline=newline) as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def write_json_atomic(path: str, data: Any) -> None:
+    """``data`` as indented JSON at ``path``, whole or not at all."""
+    write_text_atomic(path, json.dumps(data, indent=2))
+
+
+def read_summary(run_dir: str) -> dict[str, Any] | None:
+    """A run's ``summary.json`` if it is a finished run's summary; None when it is missing or
+    unreadable (torn, not an object, or without its step count), so a damaged file never counts
+    as a finished run."""
+    try:
+        with open(os.path.join(run_dir, "summary.json")) as f:
+            data = json.load(f)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict) or not isinstance(data.get("env_steps_per_seed"), int):
+        return None
+    return data
 
 
 def _jsonable(value: Any) -> Any:
@@ -248,6 +298,7 @@ def plot_learning_curve(run_dir: str, title: str, out_path: str | None = None) -
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out_path)
+    with atomic_path(out_path) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
     return out_path

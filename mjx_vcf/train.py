@@ -30,7 +30,7 @@ import envs
 from mjx_vcf import checkpoint, counterfactual, distributed, faults, normalizer, sac
 from mjx_vcf.config import ConfigError, TrainConfig
 from mjx_vcf.replay import buffer, her, sampling
-from mjx_vcf.runlog import RunLogger, plot_learning_curve
+from mjx_vcf.runlog import RunLogger, plot_learning_curve, write_json_atomic, write_text_atomic
 
 HORIZON = 50
 
@@ -865,9 +865,7 @@ class Trainer:
             for (c, d), log in zip(units, logs, strict=True):
                 if resume:  # nothing to resume from: drop what the interrupted attempt logged
                     log.truncate_after(-1)
-                with open(os.path.join(d, "config.json.tmp"), "w") as f:
-                    f.write(c.to_json())
-                os.replace(os.path.join(d, "config.json.tmp"), os.path.join(d, "config.json"))
+                write_text_atomic(os.path.join(d, "config.json"), c.to_json())
                 start = {"packed_with": pack} if pack else {}
                 log.write(
                     "event",
@@ -998,8 +996,7 @@ class Trainer:
                 "learning_curve": plot,
                 **({"packed_with": pack} if pack else {}),
             }
-            with open(os.path.join(d, "summary.json"), "w") as f:
-                json.dump(summary, f, indent=2)
+            write_json_atomic(os.path.join(d, "summary.json"), summary)  # whole or absent: "done" to the grid
             summaries.append(summary)
         return summaries if pack else summaries[0]
 

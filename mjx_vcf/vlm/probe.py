@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from mjx_vcf.runlog import write_json_atomic, write_text_atomic
 from mjx_vcf.vlm.keyframes import KeyframeConfig, KeyframeRenderer
 from mjx_vcf.vlm.local import GeometricProvider
 from mjx_vcf.vlm.metrics import VLMMetrics
@@ -243,10 +244,10 @@ def run_probe(
         )
     row = _summarise(env_name, variant, provider, model, judge, rows, metrics)
     report = ProbeReport(row=row, episodes=rows, out_dir=out)
-    with (out / "results.jsonl").open("w") as f:
-        for r in rows:
-            f.write(json.dumps(r) + "\n")
-    (out / "summary.json").write_text(json.dumps({"row": row, "metrics": metrics.as_dict()}, indent=2))
+    # results.jsonl first, summary.json last and each whole or absent: the report takes a directory
+    # with a readable summary.json for a finished probe run.
+    write_text_atomic(str(out / "results.jsonl"), "".join(json.dumps(r) + "\n" for r in rows))
+    write_json_atomic(str(out / "summary.json"), {"row": row, "metrics": metrics.as_dict()})
     return report
 
 

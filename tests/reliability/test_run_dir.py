@@ -4,7 +4,10 @@ written atomically and validated when read, and ``--resume`` says what it does w
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
+
+import pytest
 
 from mjx_vcf.runlog import read_evals
 
@@ -115,3 +118,78 @@ def test_a_run_the_warm_up_covers_warns_before_training(tmp_path, capsys):
         assert ("no gradient update will happen" in err) == warned, (total, warmup, err)
         if warned:
             assert len(err.strip().splitlines()) == 1 and "lower --warmup or raise --steps" in err
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory) -> Path:
+    """One finished tiny run, through the CLI (copied by the tests that change it)."""
+    from mjx_vcf.cli import main
+
+    run_dir = tmp_path_factory.mktemp("finished") / "run"
+    assert main([*TINY_TRAIN, "--out", str(run_dir)]) == 0
+    return run_dir
+
+
+class _Killed(BaseException):
+    """Stands in for a SIGKILL in the middle of a write (nothing after it runs)."""
+
+
+def _torn_summary_writes(monkeypatch) -> None:
+    """Make every write of a run summary die half-way through, like a kill mid-write."""
+    real_dump, real_dumps = json.dump, json.dumps
+
+    def dump(obj, fp, *args, **kwargs):
+        if isinstance(obj, dict) and "final_success" in obj:
+            fp.write(real_dumps(obj, *args, **kwargs)[:20])
+            raise _Killed
+        return real_dump(obj, fp, *args, **kwargs)
+
+    def dumps(obj, *args, **kwargs):
+        if isinstance(obj, dict) and "final_success" in obj:
+            raise _Killed
+        return real_dumps(obj, *args, **kwargs)
+
+    monkeypatch.setattr(json, "dump", dump)
+    monkeypatch.setattr(json, "dumps", dumps)
+
+
+def test_a_kill_while_writing_the_summary_leaves_no_torn_file(finished_run, tmp_path, monkeypatch):
+    """A resume of a finished run rewrites its summary; killed during that write, the previous
+    summary.json must still be whole (it used to be truncated in place, and the grid then counted
+    the torn file as a finished cell)."""
+    from mjx_vcf.cli import main
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(finished_run, run_dir)
+    before = (run_dir / "summary.json").read_text()
+    _torn_summary_writes(monkeypatch)
+    with pytest.raises(_Killed):
+        main(["train", "--resume", str(run_dir)])
+    monkeypatch.undo()
+    assert (run_dir / "summary.json").read_text() == before
+    assert not [p.name for p in run_dir.iterdir() if ".tmp" in p.name]  # no temporary left behind
+
+
+def test_a_torn_summary_is_not_a_finished_cell(tmp_path):
+    """Validated on read: a torn summary.json makes the cell partial (the grid resumes it, which
+    rewrites the summary), and the report shows it as such instead of crashing on it."""
+    from mjx_vcf import grid, report
+    from mjx_vcf.runlog import read_summary
+    from tests.reliability.conftest import rel_config
+
+    run_dir = tmp_path / "cells" / "her" / "FetchReach"
+    run_dir.mkdir(parents=True)
+    config = json.loads(rel_config(run_dir).to_json())
+    (run_dir / "config.json").write_text(json.dumps(config))
+    rows = [{"kind": "eval", "env_steps": s, "success_rate": [0.5, 1.0]} for s in (0, 100)]
+    (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    cell = {"dir": "cells/her/FetchReach", "config_hash": grid.config_hash(config), "seeds": [1, 2]}
+    for torn in ('{"env": "FetchReach", "env_st', "[1, 2]", '{"env": "FetchReach"}', ""):
+        (run_dir / "summary.json").write_text(torn)
+        assert read_summary(str(run_dir)) is None
+        status = grid.cell_status(str(run_dir), cell["config_hash"])
+        assert status.status == "partial" and "summary.json is unreadable" in status.detail, torn
+        assert report.load_cell(str(tmp_path), cell).status == "partial"
+    (run_dir / "summary.json").write_text(json.dumps({"env_steps_per_seed": 100, "wall_s": 3.0}))
+    assert grid.cell_status(str(run_dir), cell["config_hash"]).status == "done"
+    assert report.load_cell(str(tmp_path), cell).wall_s == 3.0
