@@ -8,14 +8,15 @@ stopped by non-finite values (``TrainingDiverged``) prints one line and exits wi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import shutil
 import sys
 from typing import Any, NoReturn
 
-from mjx_vcf.config import ConfigError, TrainConfig
-from mjx_vcf.runlog import clear_logs
+from mjx_vcf.config import ConfigError, TrainConfig, apply_overrides
+from mjx_vcf.runlog import clear_logs, write_text_atomic
 
 
 class UserError(Exception):
@@ -32,29 +33,82 @@ def parse_set(items: list[str]) -> dict[str, Any]:
     return out
 
 
-def _train_config(args: argparse.Namespace) -> TrainConfig:
-    overrides: dict[str, Any] = {}
-    for flag, field in (
-        ("env", "env"),
-        ("steps", "total_steps"),
-        ("seeds", "seeds"),
-        ("out", "out_dir"),
-        ("num_envs", "num_envs"),
-        ("backend", "backend"),
-        ("utd", "utd"),
-        ("warmup", "warmup_steps"),
-        ("eval_every", "eval_every"),
-        ("checkpoint_every", "checkpoint_every"),
-        ("replay_capacity", "replay_capacity"),
-        ("collision", "collision"),
-    ):
-        value = getattr(args, flag, None)
+TRAIN_FLAGS = (
+    ("env", "env"),
+    ("method", "method"),
+    ("steps", "total_steps"),
+    ("seeds", "seeds"),
+    ("out", "out_dir"),
+    ("num_envs", "num_envs"),
+    ("backend", "backend"),
+    ("utd", "utd"),
+    ("warmup", "warmup_steps"),
+    ("eval_every", "eval_every"),
+    ("checkpoint_every", "checkpoint_every"),
+    ("replay_capacity", "replay_capacity"),
+    ("collision", "collision"),
+)
+"""``train``'s flags (argparse dest) and the config fields they set."""
+
+RESUME_MAY_CHANGE = ("total_steps", "progress", "tensorboard", "keep_checkpoints", "threads", "devices")
+"""Fields a ``--resume`` may change: the horizon (extended only) and fields that change how a run
+is logged, kept or placed, never what it computes (the grid's unhashed fields, plus the horizon)."""
+
+
+def _flag_overrides(args: argparse.Namespace) -> dict[str, tuple[str, Any]]:
+    """``{config field: (the flag as typed, value)}`` of every train flag given."""
+    out: dict[str, tuple[str, Any]] = {}
+    for dest, field in TRAIN_FLAGS:
+        value = getattr(args, dest, None)
         if value is not None:
-            overrides[field] = value
+            out[field] = (f"--{dest.replace('_', '-')}", value)
     if getattr(args, "no_progress", False):
-        overrides["progress"] = False
-    overrides.update(parse_set(args.set or []))
-    return TrainConfig.for_method(args.method, **overrides).validate()
+        out["progress"] = ("--no-progress", False)
+    for key, value in parse_set(args.set or []).items():
+        out[key] = (f"--set {key}={value}", value)
+    return out
+
+
+def _train_config(args: argparse.Namespace) -> TrainConfig:
+    overrides = {k: v for k, (_, v) in _flag_overrides(args).items() if k != "method"}
+    return TrainConfig.for_method(args.method or "her", **overrides).validate()
+
+
+def _field(config: Any, dotted: str) -> Any:
+    for part in dotted.split("."):
+        config = getattr(config, part)
+    return config
+
+
+def _resume_config(args: argparse.Namespace, saved: TrainConfig) -> TrainConfig:
+    """The saved config with the flags given beside ``--resume`` applied where that is safe
+    (:data:`RESUME_MAY_CHANGE`); any flag that would change what the run computes is refused by
+    name (it used to be ignored in silence). A flag repeating the saved value is fine."""
+    run_dir = args.resume
+    if args.overwrite:
+        raise UserError("--overwrite and --resume exclude each other (--overwrite starts the run afresh)")
+    given = _flag_overrides(args)
+    out = given.pop("out_dir", None)
+    if out is not None and os.path.abspath(out[1]) != os.path.abspath(run_dir):
+        raise UserError(f"{out[0]} {out[1]} with --resume {run_dir}: a resumed run stays in its directory")
+    method = given.pop("method", None)
+    if method is not None and method[1] != saved.method:
+        raise UserError(f"{method[0]} {method[1]}: --resume {run_dir} continues its {saved.method!r} run")
+    config = apply_overrides(saved, {k: v for k, (_, v) in given.items()})
+    changed = [k for k in given if _field(config, k) != _field(saved, k)]
+    refused = [given[k][0] for k in changed if k not in RESUME_MAY_CHANGE]
+    if refused:
+        raise UserError(
+            f"{', '.join(refused)}: --resume {run_dir} continues the run with its saved config, and "
+            f"{'these change' if len(refused) > 1 else 'this changes'} what it computes; start a new "
+            f"run with --out instead (a resume may change only {', '.join(RESUME_MAY_CHANGE)})"
+        )
+    if config.total_steps < saved.total_steps:
+        raise UserError(
+            f"{given['total_steps'][0]} {config.total_steps}: --resume {run_dir} can extend the run's "
+            f"{saved.total_steps:,} env steps/seed, not shorten them"
+        )
+    return config.validate()
 
 
 def _claim_run_dir(run_dir: str, overwrite: bool) -> None:
@@ -96,7 +150,10 @@ def cmd_train(args: argparse.Namespace) -> int:
                 saved = json.load(f)
         except (OSError, ValueError) as e:
             raise UserError(f"--resume {run_dir}: config.json is unreadable ({e})") from None
-        config = TrainConfig.from_dict(saved).validate()
+        stored = TrainConfig.from_dict(saved)
+        config = _resume_config(args, stored)
+        if config.total_steps != stored.total_steps:  # the extended horizon is the run's from now on
+            write_text_atomic(path, dataclasses.replace(stored, total_steps=config.total_steps).to_json())
         trainer = Trainer(config, run_dir)
         summary = trainer.run(resume=True)
     else:
@@ -242,7 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("train", help="train one (env, method) on all its seeds in one program")
     t.add_argument("--env", help="FetchReach | FetchPush | FetchPickAndPlace | FetchSlide")
-    t.add_argument("--method", default="her", help=f"one of: {', '.join(METHODS)}")
+    t.add_argument("--method", help=f"one of: {', '.join(METHODS)} (default her)")
     t.add_argument("--steps", type=int, help="env steps per seed")
     t.add_argument("--seeds", help="comma-separated, e.g. 42,123,999")
     t.add_argument("--num-envs", type=int, dest="num_envs", help="parallel envs per seed")
@@ -254,7 +311,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--backend", help="auto | mjx | warp | mujoco")
     t.add_argument("--collision", help="trimmed | original")
     t.add_argument("--out", help="run directory")
-    t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its newest checkpoint")
+    t.add_argument(
+        "--resume",
+        metavar="RUN_DIR",
+        help="continue a run from its newest checkpoint, with its saved config (--steps may extend it; "
+        "--no-progress and --set progress/tensorboard/keep_checkpoints/threads/devices apply; other "
+        "flags that change the config are refused)",
+    )
     t.add_argument(
         "--overwrite",
         action="store_true",

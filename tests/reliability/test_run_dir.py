@@ -193,3 +193,47 @@ def test_a_torn_summary_is_not_a_finished_cell(tmp_path):
     (run_dir / "summary.json").write_text(json.dumps({"env_steps_per_seed": 100, "wall_s": 3.0}))
     assert grid.cell_status(str(run_dir), cell["config_hash"]).status == "done"
     assert report.load_cell(str(tmp_path), cell).wall_s == 3.0
+
+
+RESUME_REFUSED = {  # flags beside --resume that would change what the run computes
+    "--env": (["--env", "FetchPush"], "--env: --resume"),
+    "--method": (["--method", "per"], "--method per: --resume"),
+    "--seeds": (["--seeds", "3"], "--seeds: --resume"),
+    "--set": (["--set", "sac.gamma=0.9"], "--set sac.gamma=0.9: --resume"),
+    "two at once": (["--num-envs", "4", "--utd", "2"], "--num-envs, --utd: --resume"),
+    "--out elsewhere": (["--out", "/tmp/elsewhere"], "--out /tmp/elsewhere with --resume"),
+    "--overwrite": (["--overwrite"], "--overwrite and --resume exclude each other"),
+    "shorter --steps": (["--steps", "100"], "can extend the run's 200 env steps/seed, not shorten them"),
+}
+
+
+@pytest.mark.parametrize("case", list(RESUME_REFUSED))
+def test_resume_refuses_flags_it_cannot_apply(case, finished_run, capsys):
+    from mjx_vcf.cli import main
+
+    flags, message = RESUME_REFUSED[case]
+    before = (finished_run / "config.json").read_text()
+    assert main(["train", "--resume", str(finished_run), *flags]) == 2
+    out, err = capsys.readouterr()
+    lines = err.strip().splitlines()
+    assert out == "" and len(lines) == 1 and lines[0].startswith("mjx-vcf: error: "), err
+    assert message in lines[0], lines[0]
+    assert (finished_run / "config.json").read_text() == before
+
+
+def test_resume_applies_longer_steps_and_logging_flags(finished_run, tmp_path, capsys):
+    """--steps extends the run (and its config.json, so a later plain --resume keeps the new
+    horizon), progress flags apply, and flags repeating the saved values are accepted."""
+    from mjx_vcf.cli import main
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(finished_run, run_dir)
+    same = ["--env", "FetchReach", "--seeds", "1", "--out", str(run_dir), "--method", "her"]
+    argv = ["train", "--resume", str(run_dir), "--steps", "300", "--set", "progress=true", *same]
+    assert main(argv) == 0, capsys.readouterr().err
+    out = capsys.readouterr().out
+    assert "300/300 steps/seed" in out  # the progress line, off in the saved config
+    assert json.loads((run_dir / "summary.json").read_text())["env_steps_per_seed"] == 300
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved["total_steps"] == 300 and saved["progress"] is False  # only the horizon is kept
+    assert read_evals(str(run_dir))[0].tolist() == [0, 100, 200, 300]
