@@ -13,14 +13,12 @@ import json
 import os
 import shutil
 import sys
-from typing import Any, NoReturn
+from collections.abc import Callable
+from typing import Any
 
-from mjx_vcf.config import ConfigError, TrainConfig, apply_overrides
+from mjx_vcf.config import TrainConfig, apply_overrides
+from mjx_vcf.errors import PREFIX, ConfigError, OneLineParser, UserError, check_output_dir
 from mjx_vcf.runlog import clear_logs, write_text_atomic
-
-
-class UserError(Exception):
-    """An error the user can fix; printed as one line."""
 
 
 def parse_set(items: list[str]) -> dict[str, Any]:
@@ -120,6 +118,7 @@ def _claim_run_dir(run_dir: str, overwrite: bool) -> None:
     only what a run writes: config, logs, checkpoints), or another directory is chosen."""
     from mjx_vcf import checkpoint
 
+    check_output_dir(run_dir, "--out")
     if not os.path.isdir(run_dir) or not os.listdir(run_dir):
         return
     if not overwrite:
@@ -142,15 +141,11 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     if args.resume:
         run_dir = args.resume
-        path = os.path.join(run_dir, "config.json")
-        if not os.path.exists(path):
-            raise UserError(f"--resume {run_dir}: no config.json there (not a run directory)")
+        path, saved = _read_run_config(run_dir, "--resume")
         try:
-            with open(path) as f:
-                saved = json.load(f)
-        except (OSError, ValueError) as e:
-            raise UserError(f"--resume {run_dir}: config.json is unreadable ({e})") from None
-        stored = TrainConfig.from_dict(saved)
+            stored = TrainConfig.from_dict(saved)
+        except ConfigError as e:
+            raise UserError(f"--resume {run_dir}: config.json: {e}") from None
         config = _resume_config(args, stored)
         if config.total_steps != stored.total_steps:  # the extended horizon is the run's from now on
             write_text_atomic(path, dataclasses.replace(stored, total_steps=config.total_steps).to_json())
@@ -201,15 +196,33 @@ def cmd_vlm(args: argparse.Namespace) -> int:
     return int(probe.main(args.args) or 0)
 
 
-def _load_run(run_dir: str) -> TrainConfig:
+def _read_run_config(run_dir: str, flag: str = "") -> tuple[str, dict[str, Any]]:
+    """(path, parsed dict) of a run directory's ``config.json``; a UserError when it is not a run
+    directory or the file is unreadable, damaged or not a JSON object."""
+    where = f"{flag} {run_dir}" if flag else run_dir
     path = os.path.join(run_dir, "config.json")
-    if not os.path.exists(path):
-        raise UserError(f"{run_dir}: no config.json there (not a run directory)")
-    with open(path) as f:
-        return TrainConfig.from_dict(json.load(f))
+    if not os.path.isfile(path):
+        raise UserError(f"{where}: no config.json there (not a run directory)")
+    try:
+        with open(path) as f:
+            saved = json.load(f)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{where}: config.json is unreadable ({e})") from None
+    if not isinstance(saved, dict):
+        raise UserError(f"{where}: config.json is not a run config (a JSON {type(saved).__name__})")
+    return path, saved
 
 
-def _restore(run_dir: str):
+def _load_run(run_dir: str) -> TrainConfig:
+    try:
+        return TrainConfig.from_dict(_read_run_config(run_dir)[1]).validate()
+    except ConfigError as e:
+        raise UserError(f"{run_dir}: config.json: {e}") from None
+
+
+def _restore(run_dir: str, check: Callable[[Any], None] | None = None):
+    """(config, program, states, progress, jax) of a run's newest checkpoint; ``check(program)``
+    runs before anything is compiled or restored (argument checks that need the env)."""
     import jax
 
     from mjx_vcf import checkpoint
@@ -217,6 +230,8 @@ def _restore(run_dir: str):
 
     config = _load_run(run_dir)
     program = Program(config)
+    if check is not None:
+        check(program)
     states, progress = program.init_states(program.seed_keys())
     try:
         step, tree, meta = checkpoint.restore_latest(
@@ -249,9 +264,22 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_rollout(args: argparse.Namespace) -> int:
-    from mjx_vcf.rollout import render_policy_episode
+    from mjx_vcf.rollout import camera_names, render_policy_episode, video_problem
 
-    config, program, states, progress, jax = _restore(args.run_dir)
+    problem = video_problem(args.video)
+    if problem:
+        raise UserError(f"--video: {problem}")
+    if args.size < 16:
+        raise UserError(f"--size must be >= 16 pixels, got {args.size}")
+    check_output_dir(os.path.dirname(os.path.abspath(args.video)), "--video")
+
+    def check_camera(program: Any) -> None:
+        if args.camera not in camera_names(program.env):
+            raise UserError(
+                f"--camera {args.camera!r} unknown; valid: {', '.join(camera_names(program.env))}"
+            )
+
+    config, program, states, progress, jax = _restore(args.run_dir, check_camera)
     seed_index = (
         0 if args.seed is None else list(config.seeds).index(args.seed) if args.seed in config.seeds else None
     )
@@ -270,18 +298,10 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     return 0
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse, with its usage errors (bad flag, ``--steps lots``) as one line like every other
-    user error (argparse itself prints the whole usage block first)."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"mjx-vcf: error: {self.prog}: {message} (see {self.prog} --help)\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
     from mjx_vcf.config import METHODS
 
-    parser = _Parser(prog="mjx-vcf", description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog="mjx-vcf", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
     v = sub.add_parser("vlm", help="VLM tools (probe: the Table-1 style prompt study)")
@@ -361,7 +381,7 @@ def main(argv: list[str] | None = None) -> int:
             raise UserError("--episodes must be > 0")
         return args.func(args)
     except (UserError, ConfigError) as e:
-        print(f"mjx-vcf: error: {e}", file=sys.stderr)
+        print(f"{PREFIX}{e}", file=sys.stderr)
         return 2
     except RuntimeError as e:
         # A diverged run (non-finite values) is no bug either: one line, status 3. Only a run that
@@ -369,7 +389,7 @@ def main(argv: list[str] | None = None) -> int:
         train = sys.modules.get("mjx_vcf.train")
         if train is None or not isinstance(e, train.TrainingDiverged):
             raise
-        print(f"mjx-vcf: error: training diverged: {e}", file=sys.stderr)
+        print(f"{PREFIX}training diverged: {e}", file=sys.stderr)
         return 3
 
 

@@ -16,13 +16,9 @@ from collections.abc import Callable
 from typing import Any
 
 from mjx_vcf.counterfactual import LOCALIZERS, CFConfig
+from mjx_vcf.errors import ConfigError
 from mjx_vcf.replay.her import HER_STRATEGIES, HERConfig
 from mjx_vcf.replay.sampling import SamplerConfig, sampler_for_method
-
-
-class ConfigError(ValueError):
-    """A user-facing configuration problem (printed without a traceback by the CLI)."""
-
 
 INT32_MAX = 2**31 - 1
 """Step counters, indices and step-count constants live in int32 on the device: a larger integer
@@ -329,6 +325,8 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        if not isinstance(data, dict):  # e.g. a config.json holding a list
+            raise ConfigError(f"a run config must be a JSON object of fields, got {type(data).__name__}")
         return _from_dict(cls, data)
 
 

@@ -42,6 +42,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from mjx_vcf import verifier
+from mjx_vcf.errors import ConfigError
 
 SEED_AXIS = "seeds"
 """Mesh axis name the training program's seed axis (and the verifier's fork axis) is split over."""
@@ -96,7 +97,7 @@ def make_mesh(devices: int | Sequence[jax.Device] | None) -> Mesh | None:
     if isinstance(devices, int):
         available = jax.devices()
         if devices < 0 or devices > len(available):
-            raise ValueError(
+            raise ConfigError(
                 f"devices={devices} but {len(available)} {jax.default_backend()} device(s) are visible "
                 "(0 means all of them)"
             )

@@ -42,6 +42,7 @@ import yaml
 
 from mjx_vcf.cli import UserError, parse_set
 from mjx_vcf.config import ConfigError
+from mjx_vcf.errors import check_output_dir
 from mjx_vcf.runlog import clear_logs, format_seconds, read_summary, write_json_atomic, write_text_atomic
 
 GRID_FILE = "grid.json"
@@ -506,11 +507,25 @@ def cell_status(run_dir: str, expected_hash: str, reason: str = "") -> CellStatu
     return CellStatus("partial")
 
 
+_GRID_KEYS = ("name", "envs", "methods", "seeds", "cells")
+"""What the report needs of a grid.json (and a cell, below) before it reads anything else."""
+_CELL_KEYS = frozenset({"dir", "config_hash", "seeds", "label", "method", "env", "horizon"})
+
+
 def load_grid(out_dir: str) -> dict[str, Any]:
     path = os.path.join(out_dir, GRID_FILE)
     if not os.path.exists(path):
         raise UserError(f"{out_dir}: no {GRID_FILE} there (run `mjx-vcf grid SPEC --out {out_dir}` first)")
-    return _read_json(path)
+    rerun = f"rerun `mjx-vcf grid SPEC --out {out_dir}` to rewrite it"
+    try:
+        data = _read_json(path)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{path} is unreadable ({e}); {rerun}") from None
+    missing = [k for k in _GRID_KEYS if not isinstance(data, dict) or k not in data]
+    if missing or not all(isinstance(c, dict) and set(c) >= _CELL_KEYS for c in data["cells"]):
+        what = f"no {', '.join(missing)}" if missing else "a cell lacks its fields"
+        raise UserError(f"{path} is not a grid plan ({what}); {rerun}")
+    return data
 
 
 def _reference_data(spec: GridSpec) -> dict[str, Any] | None:
@@ -947,6 +962,7 @@ def cmd_grid(args: argparse.Namespace) -> int:
         jax.config.update("jax_compilation_cache_dir", args.compile_cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     out_dir = args.out or os.path.join("results", spec.name)
+    check_output_dir(out_dir, "--out")
     if args.jobs < 1:
         raise UserError(f"--jobs must be >= 1, got {args.jobs}")
     # What every parallel worker repeats (the cell selection and --out are added per worker).

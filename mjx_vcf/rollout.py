@@ -2,25 +2,46 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from typing import Any
 
 import jax
+import mujoco
 import numpy as np
 
-from envs.render import Renderer, take
+from envs.render import CAMERAS, Renderer, take
 from mjx_vcf import sac
+
+VIDEO_FORMATS = (".gif", ".mp4")
+
+
+def video_problem(path: str) -> str | None:
+    """Why ``path`` cannot be written by :func:`save_video` (checked before any rendering), or None."""
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in VIDEO_FORMATS:
+        return f"unsupported video format {ext or '(none)'!r} for {path!r}: use .gif or .mp4"
+    if ext == ".mp4" and importlib.util.find_spec("imageio") is None:
+        return "MP4 output needs imageio and imageio-ffmpeg; use a .gif path instead"
+    return None
+
+
+def camera_names(env: Any) -> list[str]:
+    """Cameras :class:`envs.render.Renderer` accepts for ``env``: the named views and the model's own."""
+    model = env.model
+    own = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
+    return [*CAMERAS, *(n for n in own if n)]
 
 
 def save_video(frames: list[np.ndarray], path: str, fps: int = 25) -> str:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    if path.endswith(".gif"):
+    if path.lower().endswith(".gif"):
         from PIL import Image
 
         images = [Image.fromarray(f) for f in frames]
         images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
         return path
-    if path.endswith(".mp4"):
+    if path.lower().endswith(".mp4"):
         try:
             import imageio.v2 as imageio
         except ImportError as e:

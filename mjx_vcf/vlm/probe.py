@@ -14,10 +14,10 @@ teleport-collapse rate. The keyframes sent are saved as PNGs next to ``results.j
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import datetime
 import json
+import math
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from envs.tasks import TASKS
+from mjx_vcf.errors import OneLineParser, UserError, check_output_dir
 from mjx_vcf.runlog import write_json_atomic, write_text_atomic
 from mjx_vcf.vlm.keyframes import KeyframeConfig, KeyframeRenderer
 from mjx_vcf.vlm.local import GeometricProvider
@@ -302,7 +304,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from mjx_vcf.vlm.factory import PROVIDERS, make_provider
     from mjx_vcf.vlm.pricing import CostGuard
 
-    ap = argparse.ArgumentParser(prog="python -m mjx_vcf.vlm.probe", description=__doc__.split("\n\n")[0])
+    ap = OneLineParser(prog="mjx-vcf vlm probe", description=__doc__.split("\n\n")[0])
     ap.add_argument("--env", default="FetchPush")
     ap.add_argument("--variant", default="ACTION", choices=PROPOSAL_VARIANTS)
     ap.add_argument("--provider", default="geometric", choices=PROVIDERS)
@@ -327,11 +329,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--per-call-cap", type=float, default=0.05)
     ap.add_argument("--no-verify", action="store_true")
     args = ap.parse_args(argv)
+    # User errors are raised as UserError (one line, exit 2 through mjx_vcf.cli.main), all before
+    # any env is built or any call is made.
+    if args.env not in TASKS:
+        raise UserError(f"--env {args.env!r} unknown; valid: {', '.join(TASKS)}")
+    if args.episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {args.episodes}")
+    for flag, value in (("--budget", args.budget), ("--per-call-cap", args.per_call_cap)):
+        if not math.isfinite(value) or value < 0:
+            raise UserError(f"{flag} must be a finite number >= 0 (USD), got {value}")
+    check_output_dir(args.out, "--out")
 
     os.environ.setdefault("MUJOCO_GL", "egl")
-    kf = KeyframeConfig(num_keyframes=args.keyframes, width=args.size, height=args.size)
+    try:
+        kf = KeyframeConfig(num_keyframes=args.keyframes, width=args.size, height=args.size)
+        guard = CostGuard(args.per_call_cap, args.budget)
+    except ValueError as e:
+        raise UserError(str(e)) from None
     query = QueryConfig(keyframes=kf, description_set=args.description_set)
-    guard = CostGuard(args.per_call_cap, args.budget)
     metrics = VLMMetrics()
     common = {
         "query": query,
@@ -353,8 +368,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.judge_provider is not None:
             judge = make_provider(args.judge_provider, args.judge_model, **common)
     except (MissingAPIKeyError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise UserError(str(e)) from None
     report = run_probe(
         args.env,
         args.variant,
@@ -375,4 +389,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from mjx_vcf.cli import main as cli_main  # its error handling; cli imports this module lazily
+
+    raise SystemExit(cli_main(["vlm", "probe", *sys.argv[1:]]))
