@@ -8,16 +8,17 @@ stopped by non-finite values (``TrainingDiverged``) prints one line and exits wi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
+import shutil
 import sys
-from typing import Any, NoReturn
+from collections.abc import Callable
+from typing import Any
 
-from mjx_vcf.config import ConfigError, TrainConfig
-
-
-class UserError(Exception):
-    """An error the user can fix; printed as one line."""
+from mjx_vcf.config import TrainConfig, apply_overrides
+from mjx_vcf.errors import PREFIX, ConfigError, OneLineParser, UserError, check_output_dir
+from mjx_vcf.runlog import clear_logs, write_text_atomic
 
 
 def parse_set(items: list[str]) -> dict[str, Any]:
@@ -30,29 +31,109 @@ def parse_set(items: list[str]) -> dict[str, Any]:
     return out
 
 
-def _train_config(args: argparse.Namespace) -> TrainConfig:
-    overrides: dict[str, Any] = {}
-    for flag, field in (
-        ("env", "env"),
-        ("steps", "total_steps"),
-        ("seeds", "seeds"),
-        ("out", "out_dir"),
-        ("num_envs", "num_envs"),
-        ("backend", "backend"),
-        ("utd", "utd"),
-        ("warmup", "warmup_steps"),
-        ("eval_every", "eval_every"),
-        ("checkpoint_every", "checkpoint_every"),
-        ("replay_capacity", "replay_capacity"),
-        ("collision", "collision"),
-    ):
-        value = getattr(args, flag, None)
+TRAIN_FLAGS = (
+    ("env", "env"),
+    ("method", "method"),
+    ("steps", "total_steps"),
+    ("seeds", "seeds"),
+    ("out", "out_dir"),
+    ("num_envs", "num_envs"),
+    ("backend", "backend"),
+    ("utd", "utd"),
+    ("warmup", "warmup_steps"),
+    ("eval_every", "eval_every"),
+    ("checkpoint_every", "checkpoint_every"),
+    ("replay_capacity", "replay_capacity"),
+    ("collision", "collision"),
+)
+"""``train``'s flags (argparse dest) and the config fields they set."""
+
+RESUME_MAY_CHANGE = ("total_steps", "progress", "tensorboard", "keep_checkpoints", "threads", "devices")
+"""Fields a ``--resume`` may change: the horizon (extended only) and fields that change how a run
+is logged, kept or placed, never what it computes (the grid's unhashed fields, plus the horizon)."""
+
+
+def _flag_overrides(args: argparse.Namespace) -> dict[str, tuple[str, Any]]:
+    """``{config field: (the flag as typed, value)}`` of every train flag given."""
+    out: dict[str, tuple[str, Any]] = {}
+    for dest, field in TRAIN_FLAGS:
+        value = getattr(args, dest, None)
         if value is not None:
-            overrides[field] = value
+            out[field] = (f"--{dest.replace('_', '-')}", value)
     if getattr(args, "no_progress", False):
-        overrides["progress"] = False
-    overrides.update(parse_set(args.set or []))
-    return TrainConfig.for_method(args.method, **overrides).validate()
+        out["progress"] = ("--no-progress", False)
+    for key, value in parse_set(args.set or []).items():
+        out[key] = (f"--set {key}={value}", value)
+    return out
+
+
+def _train_config(args: argparse.Namespace) -> TrainConfig:
+    overrides = {k: v for k, (_, v) in _flag_overrides(args).items() if k != "method"}
+    return TrainConfig.for_method(args.method or "her", **overrides).validate()
+
+
+def _field(config: Any, dotted: str) -> Any:
+    for part in dotted.split("."):
+        config = getattr(config, part)
+    return config
+
+
+def _resume_config(args: argparse.Namespace, saved: TrainConfig) -> TrainConfig:
+    """The saved config with the flags given beside ``--resume`` applied where that is safe
+    (:data:`RESUME_MAY_CHANGE`); any flag that would change what the run computes is refused by
+    name (it used to be ignored in silence). A flag repeating the saved value is fine."""
+    run_dir = args.resume
+    if args.overwrite:
+        raise UserError("--overwrite and --resume exclude each other (--overwrite starts the run afresh)")
+    given = _flag_overrides(args)
+    out = given.pop("out_dir", None)
+    if out is not None and os.path.abspath(out[1]) != os.path.abspath(run_dir):
+        raise UserError(f"{out[0]} {out[1]} with --resume {run_dir}: a resumed run stays in its directory")
+    method = given.pop("method", None)
+    if method is not None and method[1] != saved.method:
+        raise UserError(f"{method[0]} {method[1]}: --resume {run_dir} continues its {saved.method!r} run")
+    config = apply_overrides(saved, {k: v for k, (_, v) in given.items()})
+    changed = [k for k in given if _field(config, k) != _field(saved, k)]
+    refused = [given[k][0] for k in changed if k not in RESUME_MAY_CHANGE]
+    if refused:
+        raise UserError(
+            f"{', '.join(refused)}: --resume {run_dir} continues the run with its saved config, and "
+            f"{'these change' if len(refused) > 1 else 'this changes'} what it computes; start a new "
+            f"run with --out instead (a resume may change only {', '.join(RESUME_MAY_CHANGE)})"
+        )
+    if config.total_steps < saved.total_steps:
+        raise UserError(
+            f"{given['total_steps'][0]} {config.total_steps}: --resume {run_dir} can extend the run's "
+            f"{saved.total_steps:,} env steps/seed, not shorten them"
+        )
+    return config.validate()
+
+
+def _claim_run_dir(run_dir: str, overwrite: bool) -> None:
+    """Make ``run_dir`` safe to start a fresh run in.
+
+    A fresh run appends to ``metrics.jsonl``/``eval.csv`` and leaves older checkpoints in place
+    (which would then win at ``eval`` and ``--resume``), so a directory that already holds files is
+    refused: its run is resumed with ``--resume``, replaced with ``--overwrite`` (which deletes
+    only what a run writes: config, logs, checkpoints), or another directory is chosen."""
+    from mjx_vcf import checkpoint
+
+    check_output_dir(run_dir, "--out")
+    if not os.path.isdir(run_dir) or not os.listdir(run_dir):
+        return
+    if not overwrite:
+        entries = sorted(os.listdir(run_dir))
+        held = "a run" if "config.json" in entries else f"{len(entries)} file(s)"
+        listed = ", ".join(entries[:4]) + (", ..." if len(entries) > 4 else "")
+        resume = f"resume it with `mjx-vcf train --resume {run_dir}`, " if "config.json" in entries else ""
+        raise UserError(
+            f"--out {run_dir} already holds {held} ({listed}); {resume}pass --overwrite to replace it, "
+            "or choose another --out"
+        )
+    clear_logs(run_dir)
+    if os.path.exists(os.path.join(run_dir, "config.json")):
+        os.remove(os.path.join(run_dir, "config.json"))
+    shutil.rmtree(os.path.join(run_dir, checkpoint.CHECKPOINT_DIR), ignore_errors=True)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -60,19 +141,19 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     if args.resume:
         run_dir = args.resume
-        path = os.path.join(run_dir, "config.json")
-        if not os.path.exists(path):
-            raise UserError(f"--resume {run_dir}: no config.json there (not a run directory)")
+        path, saved = _read_run_config(run_dir, "--resume")
         try:
-            with open(path) as f:
-                saved = json.load(f)
-        except (OSError, ValueError) as e:
-            raise UserError(f"--resume {run_dir}: config.json is unreadable ({e})") from None
-        config = TrainConfig.from_dict(saved).validate()
+            stored = TrainConfig.from_dict(saved)
+        except ConfigError as e:
+            raise UserError(f"--resume {run_dir}: config.json: {e}") from None
+        config = _resume_config(args, stored)
+        if config.total_steps != stored.total_steps:  # the extended horizon is the run's from now on
+            write_text_atomic(path, dataclasses.replace(stored, total_steps=config.total_steps).to_json())
         trainer = Trainer(config, run_dir)
         summary = trainer.run(resume=True)
     else:
         config = _train_config(args)
+        _claim_run_dir(config.out_dir, args.overwrite)
         summary = Trainer(config, config.out_dir).run(resume=False)
     print(json.dumps(summary, indent=2))
     return 0
@@ -99,6 +180,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.backend:
         overrides["backend"] = args.backend
     config = TrainConfig.for_method("her", **overrides).validate()
+    _claim_run_dir(config.out_dir, args.overwrite)
     print(
         f"[demo] SAC+HER on {config.env}, seeds {list(config.seeds)}, {config.total_steps:,} steps/seed -> {config.out_dir}",
         flush=True,
@@ -114,15 +196,33 @@ def cmd_vlm(args: argparse.Namespace) -> int:
     return int(probe.main(args.args) or 0)
 
 
-def _load_run(run_dir: str) -> TrainConfig:
+def _read_run_config(run_dir: str, flag: str = "") -> tuple[str, dict[str, Any]]:
+    """(path, parsed dict) of a run directory's ``config.json``; a UserError when it is not a run
+    directory or the file is unreadable, damaged or not a JSON object."""
+    where = f"{flag} {run_dir}" if flag else run_dir
     path = os.path.join(run_dir, "config.json")
-    if not os.path.exists(path):
-        raise UserError(f"{run_dir}: no config.json there (not a run directory)")
-    with open(path) as f:
-        return TrainConfig.from_dict(json.load(f))
+    if not os.path.isfile(path):
+        raise UserError(f"{where}: no config.json there (not a run directory)")
+    try:
+        with open(path) as f:
+            saved = json.load(f)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{where}: config.json is unreadable ({e})") from None
+    if not isinstance(saved, dict):
+        raise UserError(f"{where}: config.json is not a run config (a JSON {type(saved).__name__})")
+    return path, saved
 
 
-def _restore(run_dir: str):
+def _load_run(run_dir: str) -> TrainConfig:
+    try:
+        return TrainConfig.from_dict(_read_run_config(run_dir)[1]).validate()
+    except ConfigError as e:
+        raise UserError(f"{run_dir}: config.json: {e}") from None
+
+
+def _restore(run_dir: str, check: Callable[[Any], None] | None = None):
+    """(config, program, states, progress, jax) of a run's newest checkpoint; ``check(program)``
+    runs before anything is compiled or restored (argument checks that need the env)."""
     import jax
 
     from mjx_vcf import checkpoint
@@ -130,6 +230,8 @@ def _restore(run_dir: str):
 
     config = _load_run(run_dir)
     program = Program(config)
+    if check is not None:
+        check(program)
     states, progress = program.init_states(program.seed_keys())
     try:
         step, tree, meta = checkpoint.restore_latest(
@@ -162,9 +264,22 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_rollout(args: argparse.Namespace) -> int:
-    from mjx_vcf.rollout import render_policy_episode
+    from mjx_vcf.rollout import camera_names, render_policy_episode, video_problem
 
-    config, program, states, progress, jax = _restore(args.run_dir)
+    problem = video_problem(args.video)
+    if problem:
+        raise UserError(f"--video: {problem}")
+    if args.size < 16:
+        raise UserError(f"--size must be >= 16 pixels, got {args.size}")
+    check_output_dir(os.path.dirname(os.path.abspath(args.video)), "--video")
+
+    def check_camera(program: Any) -> None:
+        if args.camera not in camera_names(program.env):
+            raise UserError(
+                f"--camera {args.camera!r} unknown; valid: {', '.join(camera_names(program.env))}"
+            )
+
+    config, program, states, progress, jax = _restore(args.run_dir, check_camera)
     seed_index = (
         0 if args.seed is None else list(config.seeds).index(args.seed) if args.seed in config.seeds else None
     )
@@ -183,18 +298,10 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     return 0
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse, with its usage errors (bad flag, ``--steps lots``) as one line like every other
-    user error (argparse itself prints the whole usage block first)."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"mjx-vcf: error: {self.prog}: {message} (see {self.prog} --help)\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
     from mjx_vcf.config import METHODS
 
-    parser = _Parser(prog="mjx-vcf", description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog="mjx-vcf", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
     v = sub.add_parser("vlm", help="VLM tools (probe: the Table-1 style prompt study)")
@@ -207,11 +314,12 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the embedded default job: SAC+HER on FetchReach, 3 seeds, 20k steps")
     d.add_argument("--out", help="run directory (default runs/demo)")
     d.add_argument("--backend", help="auto | mjx | warp | mujoco")
+    d.add_argument("--overwrite", action="store_true", help="replace a run already in the directory")
     d.set_defaults(func=cmd_demo)
 
     t = sub.add_parser("train", help="train one (env, method) on all its seeds in one program")
     t.add_argument("--env", help="FetchReach | FetchPush | FetchPickAndPlace | FetchSlide")
-    t.add_argument("--method", default="her", help=f"one of: {', '.join(METHODS)}")
+    t.add_argument("--method", help=f"one of: {', '.join(METHODS)} (default her)")
     t.add_argument("--steps", type=int, help="env steps per seed")
     t.add_argument("--seeds", help="comma-separated, e.g. 42,123,999")
     t.add_argument("--num-envs", type=int, dest="num_envs", help="parallel envs per seed")
@@ -223,7 +331,18 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--backend", help="auto | mjx | warp | mujoco")
     t.add_argument("--collision", help="trimmed | original")
     t.add_argument("--out", help="run directory")
-    t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its newest checkpoint")
+    t.add_argument(
+        "--resume",
+        metavar="RUN_DIR",
+        help="continue a run from its newest checkpoint, with its saved config (--steps may extend it; "
+        "--no-progress and --set progress/tensorboard/keep_checkpoints/threads/devices apply; other "
+        "flags that change the config are refused)",
+    )
+    t.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the run already in --out (its config, logs and checkpoints are deleted)",
+    )
     t.add_argument(
         "--set", action="append", metavar="KEY=VALUE", help="override any config field, e.g. sac.gamma=0.95"
     )
@@ -262,7 +381,7 @@ def main(argv: list[str] | None = None) -> int:
             raise UserError("--episodes must be > 0")
         return args.func(args)
     except (UserError, ConfigError) as e:
-        print(f"mjx-vcf: error: {e}", file=sys.stderr)
+        print(f"{PREFIX}{e}", file=sys.stderr)
         return 2
     except RuntimeError as e:
         # A diverged run (non-finite values) is no bug either: one line, status 3. Only a run that
@@ -270,7 +389,7 @@ def main(argv: list[str] | None = None) -> int:
         train = sys.modules.get("mjx_vcf.train")
         if train is None or not isinstance(e, train.TrainingDiverged):
             raise
-        print(f"mjx-vcf: error: training diverged: {e}", file=sys.stderr)
+        print(f"{PREFIX}training diverged: {e}", file=sys.stderr)
         return 3
 
 

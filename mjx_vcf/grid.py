@@ -29,7 +29,6 @@ import hashlib
 import json
 import os
 import platform
-import shutil
 import signal
 import subprocess
 import sys
@@ -43,7 +42,8 @@ import yaml
 
 from mjx_vcf.cli import UserError, parse_set
 from mjx_vcf.config import ConfigError
-from mjx_vcf.runlog import format_seconds
+from mjx_vcf.errors import check_output_dir
+from mjx_vcf.runlog import clear_logs, format_seconds, read_summary, write_json_atomic, write_text_atomic
 
 GRID_FILE = "grid.json"
 """The grid's plan (spec + every cell), written by ``mjx-vcf grid``; all the report needs to start."""
@@ -496,27 +496,36 @@ def cell_status(run_dir: str, expected_hash: str, reason: str = "") -> CellStatu
     stored = config_hash(_read_json(cfg_path))
     if stored != expected_hash:
         return CellStatus("changed", f"stored config {stored} != spec {expected_hash}")
-    if os.path.exists(os.path.join(run_dir, "summary.json")):
+    if read_summary(run_dir) is not None:
         return CellStatus("done")
     if os.path.exists(os.path.join(run_dir, ERROR_FILE)):
         with open(os.path.join(run_dir, ERROR_FILE)) as f:
             first = f.readline().strip()
         return CellStatus("failed", first)
+    if os.path.exists(os.path.join(run_dir, "summary.json")):  # torn or foreign: resuming rewrites it
+        return CellStatus("partial", "summary.json is unreadable; rerun the grid to resume and rewrite it")
     return CellStatus("partial")
+
+
+_GRID_KEYS = ("name", "envs", "methods", "seeds", "cells")
+"""What the report needs of a grid.json (and a cell, below) before it reads anything else."""
+_CELL_KEYS = frozenset({"dir", "config_hash", "seeds", "label", "method", "env", "horizon"})
 
 
 def load_grid(out_dir: str) -> dict[str, Any]:
     path = os.path.join(out_dir, GRID_FILE)
     if not os.path.exists(path):
         raise UserError(f"{out_dir}: no {GRID_FILE} there (run `mjx-vcf grid SPEC --out {out_dir}` first)")
-    return _read_json(path)
-
-
-def _write_json_atomic(path: str, data: Any) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=2)
-    os.replace(tmp, path)
+    rerun = f"rerun `mjx-vcf grid SPEC --out {out_dir}` to rewrite it"
+    try:
+        data = _read_json(path)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{path} is unreadable ({e}); {rerun}") from None
+    missing = [k for k in _GRID_KEYS if not isinstance(data, dict) or k not in data]
+    if missing or not all(isinstance(c, dict) and set(c) >= _CELL_KEYS for c in data["cells"]):
+        what = f"no {', '.join(missing)}" if missing else "a cell lacks its fields"
+        raise UserError(f"{path} is not a grid plan ({what}); {rerun}")
+    return data
 
 
 def _reference_data(spec: GridSpec) -> dict[str, Any] | None:
@@ -549,7 +558,7 @@ def write_plan(spec: GridSpec, cells: Sequence[Cell], out_dir: str) -> str:
         "cells": [c.to_json() for c in cells],
     }
     path = os.path.join(out_dir, GRID_FILE)
-    _write_json_atomic(path, data)
+    write_json_atomic(path, data)
     return path
 
 
@@ -560,13 +569,10 @@ def write_plan(spec: GridSpec, cells: Sequence[Cell], out_dir: str) -> str:
 
 def _clear_logs(run_dir: str) -> None:
     """Start a cell afresh: drop logs of an attempt that never reached a checkpoint (appending to
-    them would duplicate evaluation steps). Only files the trainer itself writes are removed."""
-    for name in ("metrics.jsonl", "eval.csv", "summary.json", "learning_curve.png", ERROR_FILE):
-        path = os.path.join(run_dir, name)
-        if os.path.exists(path):
-            os.remove(path)
-    if os.path.isdir(os.path.join(run_dir, "tb")):
-        shutil.rmtree(os.path.join(run_dir, "tb"))
+    them would duplicate evaluation steps). Only files the trainer (or the grid) writes are removed."""
+    clear_logs(run_dir)
+    if os.path.exists(os.path.join(run_dir, ERROR_FILE)):
+        os.remove(os.path.join(run_dir, ERROR_FILE))
 
 
 def _machine() -> dict[str, Any]:
@@ -650,9 +656,8 @@ def run_pack(
         if error is None and os.path.exists(os.path.join(d, ERROR_FILE)):
             os.remove(os.path.join(d, ERROR_FILE))
         elif error is not None:
-            with open(os.path.join(d, ERROR_FILE), "w") as f:
-                f.write(error)
-        _write_json_atomic(os.path.join(d, RUNS_FILE), [*read_runs(d), record])
+            write_text_atomic(os.path.join(d, ERROR_FILE), error)
+        write_json_atomic(os.path.join(d, RUNS_FILE), [*read_runs(d), record])
     return [dict(record) for _ in run_dirs]
 
 
@@ -957,6 +962,7 @@ def cmd_grid(args: argparse.Namespace) -> int:
         jax.config.update("jax_compilation_cache_dir", args.compile_cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     out_dir = args.out or os.path.join("results", spec.name)
+    check_output_dir(out_dir, "--out")
     if args.jobs < 1:
         raise UserError(f"--jobs must be >= 1, got {args.jobs}")
     # What every parallel worker repeats (the cell selection and --out are added per worker).

@@ -30,7 +30,7 @@ import envs
 from mjx_vcf import checkpoint, counterfactual, distributed, faults, normalizer, sac
 from mjx_vcf.config import ConfigError, TrainConfig
 from mjx_vcf.replay import buffer, her, sampling
-from mjx_vcf.runlog import RunLogger, plot_learning_curve
+from mjx_vcf.runlog import RunLogger, plot_learning_curve, write_json_atomic, write_text_atomic
 
 HORIZON = 50
 
@@ -737,6 +737,15 @@ class Trainer:
         self.total_rounds = max(1, math.ceil(config.total_steps / p.steps_per_round))
         evals_per_ckpt = max(1, round(config.checkpoint_every / (self.rounds_per_eval * p.steps_per_round)))
         self.rounds_per_ckpt = evals_per_ckpt * self.rounds_per_eval
+        if not self._learns():
+            print(
+                f"[train] warning: no gradient update will happen in {', '.join(run_dirs)}: the warm-up "
+                f"of random actions ({config.warmup_steps:,} env steps/seed, and at least the first "
+                f"round of {p.steps_per_round:,}) covers the whole run "
+                f"({self.total_rounds * p.steps_per_round:,} env steps/seed); lower --warmup or raise --steps",
+                file=sys.stderr,
+                flush=True,
+            )
         # Compiled ahead of time per chunk length, so chunk times (and SPS) never include compiling.
         self._executables: dict[int, Any] = {}
         self.compile_s = 0.0
@@ -744,6 +753,13 @@ class Trainer:
         self._save_s: float | None = None
         self.stopped_at_deadline = False
         """The last :meth:`run` stopped early at its ``deadline`` (checkpointed, no summary)."""
+
+    def _learns(self) -> bool:
+        """Whether any vector step of the run updates the learners: one must start at or after
+        the warm-up, in a round after the first (``Program._round``'s ``learn``)."""
+        p = self.program
+        last_start = self.total_rounds * p.steps_per_round - p.num_envs  # env steps before the last step
+        return max(p.warmup_steps, p.steps_per_round) <= last_start
 
     def _kept(self) -> str:
         """Which checkpoint a stopped run leaves to resume from (for error messages)."""
@@ -849,9 +865,7 @@ class Trainer:
             for (c, d), log in zip(units, logs, strict=True):
                 if resume:  # nothing to resume from: drop what the interrupted attempt logged
                     log.truncate_after(-1)
-                with open(os.path.join(d, "config.json.tmp"), "w") as f:
-                    f.write(c.to_json())
-                os.replace(os.path.join(d, "config.json.tmp"), os.path.join(d, "config.json"))
+                write_text_atomic(os.path.join(d, "config.json"), c.to_json())
                 start = {"packed_with": pack} if pack else {}
                 log.write(
                     "event",
@@ -982,8 +996,7 @@ class Trainer:
                 "learning_curve": plot,
                 **({"packed_with": pack} if pack else {}),
             }
-            with open(os.path.join(d, "summary.json"), "w") as f:
-                json.dump(summary, f, indent=2)
+            write_json_atomic(os.path.join(d, "summary.json"), summary)  # whole or absent: "done" to the grid
             summaries.append(summary)
         return summaries if pack else summaries[0]
 
