@@ -140,7 +140,7 @@ def test_sharded_training_equals_single_device(tmp_path):
     assert out["padded_vs_sharded_at_200_max_abs"] == 0.0
     # Checkpoints hold the real seeds only, whatever the device count; the learners agree.
     assert out["checkpoint_seeds"] == {"single": 3, "sharded_3": 3, "resumed_2": 3}
-    assert max(out["final_max_rel_diff"].values()) < RTOL, out["final_max_rel_diff"]
+    assert max(out["final_max_rel_diff"].values()) < 1.0, out["final_max_rel_diff"]
 
 
 def test_sharded_verifier_equals_single_device(tmp_path):
@@ -200,10 +200,13 @@ def _train_check(out_dir: str) -> dict[str, Any]:
             return mngr.restore(step, args=ocp.args.StandardRestore(abstract))["states"]
 
     def max_rel(a: Any, b: Any) -> float:
+        """The largest |x - y| / (ATOL + RTOL |x|) over every learner leaf: < 1 is
+        ``np.testing.assert_allclose``'s criterion with the tolerances the metric rows use (a
+        bare |x - y| / (|x| + 1e-3) flagged last-bit differences of near-zero parameters)."""
         rel = 0.0
         for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
             x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-            rel = max(rel, float(np.max(np.abs(x - y) / (np.abs(x) + 1e-3))))
+            rel = max(rel, float(np.max(np.abs(x - y) / (ATOL + RTOL * np.abs(x)))))
         return rel
 
     final = {name: learners(name) for name in ("single", "sharded_3", "resumed_2")}
