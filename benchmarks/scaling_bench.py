@@ -140,7 +140,7 @@ def main() -> None:
     ap.add_argument("--devices", help="device counts, e.g. 1,2,4,8 (default: powers of 2 up to all)")
     ap.add_argument("--env", default="FetchPush")
     ap.add_argument("--method", default="her")
-    ap.add_argument("--backend", default="auto", help="auto (mjx on GPU) | mjx | mujoco")
+    ap.add_argument("--backend", default="auto", help="auto (mjx on GPU) | mjx | warp | mujoco")
     ap.add_argument("--num-envs", type=int, default=16, help="parallel envs per seed")
     ap.add_argument("--seeds-per-device", type=int, default=3, help="weak scaling (default)")
     ap.add_argument("--seeds", type=int, help="strong scaling: this many seeds at every device count")

@@ -73,7 +73,7 @@ _SPEC_KEYS = {
     "total_steps": "default horizon: env steps per seed for every method (default 500k)",
     "horizons": "per-method horizon overrides: {method: steps} or {method: {env|default: steps}}",
     "num_envs": "parallel envs per seed",
-    "backend": "auto | mjx | mujoco",
+    "backend": "auto | mjx | warp | mujoco",
     "overrides": "trainer overrides for every cell (dotted keys or nested maps)",
     "method_overrides": "{method: overrides} applied after 'overrides'",
     "vlm": "vlm.* settings applied to the cells that need a VLM (provider, model, base_url, ...)",
