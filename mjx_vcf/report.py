@@ -144,6 +144,8 @@ class CellResult:
     device: str | None = None
     machine: str = ""
     resumes: int = 0
+    vlm_warning: str | None = None
+    """The run's VLM-channel warning (failed calls by kind, or no answer at all), from its summary."""
 
     @property
     def done(self) -> bool:
@@ -249,6 +251,8 @@ def load_cell(out_dir: str, cell: Mapping[str, Any]) -> CellResult:
         res.packed_with = summary.get("packed_with")
         # Older runs stored their first chunk's time including compilation under another name.
         res.compile_s = summary.get("compile_s", summary.get("first_chunk_s_incl_compile"))
+        vlm = summary.get("vlm")
+        res.vlm_warning = vlm.get("warning") if isinstance(vlm, dict) else None
         if len(steps):
             res.stats = seed_stats(res.final)
     return res
@@ -881,6 +885,11 @@ def _results_md(
         ),
         "",
     ]
+    warned = [r for r in results if r.vlm_warning]
+    if warned:  # a cell of HER fallbacks must not pass for a VLM result
+        parts += ["**VLM channel warnings** (these cells' VLM calls failed and fell back to HER):", ""]
+        parts += [f"- `{r.cell['env']}` / `{r.label}`: {r.vlm_warning}" for r in warned]
+        parts += [""]
     if averages:
         parts += ["**Averages over envs** (mean of cell means; SE = √ΣSE²/k):", ""]
         parts += [

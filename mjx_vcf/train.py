@@ -842,6 +842,11 @@ class Trainer:
         p = self.program
         units = list(zip(self.configs, self.run_dirs, strict=True))
         pack = [c.method for c in self.configs] if p.packed else None
+        channel = None
+        if p.host_vlm:  # first: its preflight refuses a rejected key before the run dir is touched
+            from mjx_vcf.vlm_channel import HostVLMChannel
+
+            channel = HostVLMChannel(p)
         for d in self.run_dirs:
             os.makedirs(d, exist_ok=True)
         logs = [RunLogger(d, c.seeds, tensorboard=c.tensorboard, progress=c.progress) for c, d in units]
@@ -879,11 +884,6 @@ class Trainer:
                     method=c.method,
                     **start,
                 )
-        channel = None
-        if p.host_vlm:
-            from mjx_vcf.vlm_channel import HostVLMChannel
-
-            channel = HostVLMChannel(p)
         t_start = time.time()
         last_success: list[np.ndarray] | None = None
         try:
@@ -977,6 +977,9 @@ class Trainer:
                 for c in self.configs
             ]  # fmt: skip
             return stopped if pack else stopped[0]
+        vlm = channel.summary() if channel is not None else None
+        if vlm is not None and vlm["warning"]:  # loud: a run of fallbacks looks like a weak model
+            print(f"[train] warning: {vlm['warning']}", file=sys.stderr, flush=True)
         summaries = []
         for i, (c, d) in enumerate(units):
             plot = plot_learning_curve(d, f"{c.env} / {c.method} ({len(c.seeds)} seeds)")
@@ -995,6 +998,7 @@ class Trainer:
                 "devices": p.groups[0].layout.n_devices,
                 "learning_curve": plot,
                 **({"packed_with": pack} if pack else {}),
+                **({"vlm": vlm} if vlm is not None else {}),
             }
             write_json_atomic(os.path.join(d, "summary.json"), summary)  # whole or absent: "done" to the grid
             summaries.append(summary)

@@ -173,6 +173,7 @@ class HostVLMChannel:
 
     def __init__(self, program: Any, metrics_sink: Any = None):
         from mjx_vcf.vlm import CallGate, GateConfig, PipelineConfig, VLMMetrics, VLMWorkerPool, make_provider
+        from mjx_vcf.vlm.factory import preflight
         from mjx_vcf.vlm.pricing import CostGuard
 
         c = program.config
@@ -196,6 +197,8 @@ class HostVLMChannel:
             base_url=v.base_url,
             anthropic=AnthropicConfig(timeout_s=v.timeout_s, max_retries=v.max_retries),
         )
+        preflight(provider)  # a rejected key or unknown model stops here, before the run starts
+        self.provider_name, self.model = provider.name, provider.model
         variant = None
         if c.cf.proposer == "vlm":
             variant = "ACHIEVED_GOAL" if c.cf.channel == "goal" else "ACTION"
@@ -273,13 +276,17 @@ class HostVLMChannel:
 
     # -- back into the replay buffers -------------------------------------------------------------
     def apply(self, states: Any, key: jax.Array) -> tuple[Any, dict[str, float]]:
-        """Poll finished jobs and write them on device; never blocks on a VLM."""
+        """Poll finished jobs and write them on device; never blocks on a VLM. Raises
+        :class:`~mjx_vcf.vlm.types.VLMSetupError` on a rejected key or unknown model."""
+        from mjx_vcf.vlm.types import raise_if_fatal
+
         results = self.pool.poll()
         if not results:
             return states, {}
         n_seeds = len(self.program.config.seeds)
         per_seed: list[list[tuple[Any, dict]]] = [[] for _ in range(n_seeds)]
         for res in results:
+            raise_if_fatal(res.localisation, res.proposal, res.judgement)
             self.counts["answers"] += 1
             match = next(
                 (
@@ -302,6 +309,35 @@ class HostVLMChannel:
             for k, v in jax.device_get(m).items():
                 totals[k] = totals.get(k, 0.0) + float(np.sum(v))
         return states, totals
+
+    def summary(self) -> dict[str, Any]:
+        """What the channel got from the VLM over the run, for summary.json: calls, answers that
+        arrived and parsed, failures by kind, and a ``warning`` when any call failed or no call
+        gave a usable answer (None otherwise)."""
+        c = dict(self.metrics.counts)
+        calls, answered, parsed = c.get("calls", 0), c.get("answered", 0), c.get("parsed", 0)
+        failures = {k.split("/", 1)[1]: n for k, n in sorted(c.items()) if k.startswith("failures/")}
+        warning = None
+        who = f"VLM channel ({self.provider_name} {self.model})"
+        if calls == 0:
+            warning = f"{who} made no call: no failed episode reached it; every episode used plain HER"
+        elif parsed == 0 or failures:
+            kinds = ", ".join(f"{k} {n}" for k, n in sorted(failures.items(), key=lambda kv: -kv[1]))
+            warning = (
+                f"{who}: {parsed} of {calls} calls gave a usable answer"
+                + (" (no VLM answer at all)" if parsed == 0 else "")
+                + (f"; failures, which fell back to HER: {kinds}" if kinds else "")
+            )
+        return {
+            "provider": self.provider_name,
+            "model": self.model,
+            "calls": calls,
+            "answered": answered,
+            "parsed": parsed,
+            "failures": failures,
+            "no_answer": parsed == 0,
+            "warning": warning,
+        }
 
     def _pack(self, rows_per_seed: list[list[tuple[Any, dict]]]) -> VLMInputs:
         """Pad each seed's answers to the queue size and stack over seeds (host numpy)."""

@@ -612,3 +612,27 @@ def test_time_limit_reaches_the_trainer_and_a_stopped_cell_stays_partial(
     assert main(["grid", spec, "--out", copy, "--dry-run", "--only", "method=her"]) == 0
     assert " partial " in capsys.readouterr().out.splitlines()[1]
     assert main(["grid", spec, "--out", copy, "--time-limit", "0"]) == 2  # a clear error, not a silent no-op
+
+
+def test_report_names_a_vlm_channel_without_answers(tiny_grid, tmp_path):
+    """A cell whose summary.json says its VLM channel got no answer is named in RESULTS.md."""
+    _, out = tiny_grid
+    copy = str(tmp_path / "out")
+    shutil.copytree(out, copy)
+    (summary_path,) = [
+        os.path.join(d, "summary.json")
+        for d, _, files in os.walk(os.path.join(copy, "cells"))
+        if "summary.json" in files
+    ][:1]
+    with open(summary_path) as f:
+        summary = json.load(f)
+    warning = (
+        "VLM channel (anthropic claude-opus-4-7): 0 of 9 calls gave a usable answer (no VLM answer at all)"
+    )
+    summary["vlm"] = {"no_answer": True, "warning": warning}
+    with open(summary_path, "w") as f:
+        json.dump(summary, f)
+    assert main(["report", copy]) == 0
+    md = _read(os.path.join(copy, "RESULTS.md"))
+    assert "**VLM channel warnings**" in md and warning in md
+    assert "VLM channel warnings" not in _read(os.path.join(out, "RESULTS.md"))

@@ -37,7 +37,7 @@ from mjx_vcf.vlm.pricing import (
 )
 from mjx_vcf.vlm.query import Query, RawAnswer
 from mjx_vcf.vlm.redact import register_secret, scrub
-from mjx_vcf.vlm.types import FailureKind, Usage
+from mjx_vcf.vlm.types import FailureKind, Usage, fatal_error
 
 DEFAULT_MODEL = "claude-opus-4-7"
 """The paper's VLM (Claude Opus 4.7); the SDK's ``ModelParam`` lists it."""
@@ -114,7 +114,9 @@ def classify_exception(e: BaseException) -> tuple[FailureKind, str]:
             return FailureKind.SERVER_ERROR, msg
         if code in (401, 403):
             return FailureKind.AUTH, msg
-        if code in (400, 404, 413, 422):
+        if code == 404:  # not_found_error: an unknown model id (or a base URL with no API)
+            return FailureKind.NOT_FOUND, msg
+        if code in (400, 413, 422):
             return FailureKind.BAD_REQUEST, msg
         return FailureKind.API_ERROR, msg
     if isinstance(e, anthropic.AnthropicError):
@@ -197,6 +199,31 @@ class AnthropicBackend:
             max_retries=config.max_retries,
             http_client=http_client,
         )
+
+    # -- preflight -------------------------------------------------------------------------------
+    def preflight(self) -> None:
+        """Raise :class:`~mjx_vcf.vlm.types.VLMSetupError` if the API refuses the key (401/403)
+        or does not know the model (404 ``not_found_error``).
+
+        One free ``GET /v1/models/{model}``, without retries: a run with a rejected key would
+        otherwise train to the end with every call a counted failure, looking like a bad model.
+        Anything else (timeouts, 5xx, an endpoint without the models API) is inconclusive and
+        passes: those failures are transient, counted and summarised at the end of the run."""
+        import anthropic
+
+        try:
+            self._client.with_options(max_retries=0).models.retrieve(self.model)
+        except anthropic.APIStatusError as e:
+            body = e.body if isinstance(e.body, dict) else {}
+            error = body.get("error") if isinstance(body.get("error"), dict) else {}
+            if e.status_code == 404 and error.get("type") != "not_found_error":
+                return  # a 404 of a proxy that lacks the models API says nothing about the model
+            kind, msg = classify_exception(e)
+            fatal = fatal_error(self.provider, self.model, kind, msg)
+            if fatal is not None:
+                raise fatal from None
+        except anthropic.AnthropicError:
+            return  # unreachable now: the run's calls will count it, as they count any outage
 
     # -- request ---------------------------------------------------------------------------------
     def request_params(self, query: Query, max_tokens: int) -> dict[str, Any]:

@@ -95,3 +95,16 @@ def make_provider(
     if cache_dir is not None:
         backend = CachedBackend(backend, cache_dir)
     return VLMProvider(backend, query, metrics=metrics, env_for=env_for)
+
+
+def preflight(provider: Provider) -> None:
+    """Check the live backend behind ``provider`` (through a cache or a recording cassette) with
+    its ``preflight()``, if it has one: raises :class:`~mjx_vcf.vlm.types.VLMSetupError` for a
+    rejected key or an unknown model. Rule-based and replay providers make no call."""
+    backend = getattr(provider, "backend", None)
+    while backend is not None:
+        check = getattr(backend, "preflight", None)
+        if check is not None:
+            check()
+            return
+        backend = getattr(backend, "inner", None)

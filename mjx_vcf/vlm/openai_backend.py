@@ -166,8 +166,10 @@ class OpenAICompatBackend:
                     if code >= 500
                     else FailureKind.AUTH
                     if code in (401, 403)
+                    else FailureKind.NOT_FOUND
+                    if code == 404
                     else FailureKind.BAD_REQUEST
-                    if code in (400, 404, 413, 422)
+                    if code in (400, 413, 422)
                     else FailureKind.API_ERROR
                 )
                 error = f"HTTP {code}: {response.text[:300]}"

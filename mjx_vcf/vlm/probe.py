@@ -33,7 +33,7 @@ from mjx_vcf.vlm.keyframes import KeyframeConfig, KeyframeRenderer
 from mjx_vcf.vlm.local import GeometricProvider
 from mjx_vcf.vlm.metrics import VLMMetrics
 from mjx_vcf.vlm.provider import Provider, QueryConfig
-from mjx_vcf.vlm.types import PROPOSAL_VARIANTS, EpisodeRecord, VLMResult, canonical_task
+from mjx_vcf.vlm.types import PROPOSAL_VARIANTS, EpisodeRecord, VLMResult, canonical_task, raise_if_fatal
 from mjx_vcf.vlm.worker import heuristic_frame_on
 
 PolicyFn = Callable[[dict[str, np.ndarray], np.random.Generator], np.ndarray]
@@ -214,6 +214,7 @@ def run_probe(
         step = heur.localisation.step
         if variant != "ALL":
             loc = provider.localise(rec)
+            raise_if_fatal(loc)  # a rejected key is no model result: stop, one line
             if loc.ok and loc.localisation is not None:
                 step = loc.localisation.step
                 metrics.record_agreement(loc.localisation.frame_index, heuristic_frame_on(loc, heur))
@@ -221,6 +222,7 @@ def run_probe(
         jr = None
         if judge is not None and prop.ok and prop.proposal is not None:
             jr = judge.judge(rec, prop.proposal)
+        raise_if_fatal(prop, jr)
         for result, source in ((loc, provider), (prop, provider), (jr, judge)):
             if result is not None and source is not None and source.metrics is not metrics:
                 metrics.record(result)  # (a provider sharing ``metrics`` has recorded it already)
@@ -301,7 +303,7 @@ def _summarise(
 
 def main(argv: Sequence[str] | None = None) -> int:
     from mjx_vcf.vlm.anthropic_backend import MissingAPIKeyError
-    from mjx_vcf.vlm.factory import PROVIDERS, make_provider
+    from mjx_vcf.vlm.factory import PROVIDERS, make_provider, preflight
     from mjx_vcf.vlm.pricing import CostGuard
 
     ap = OneLineParser(prog="mjx-vcf vlm probe", description=__doc__.split("\n\n")[0])
@@ -369,6 +371,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             judge = make_provider(args.judge_provider, args.judge_model, **common)
     except (MissingAPIKeyError, ValueError) as e:
         raise UserError(str(e)) from None
+    for p in (provider, judge):
+        if p is not None:
+            preflight(p)  # a rejected key or unknown model: one line, before any episode is rendered
     report = run_probe(
         args.env,
         args.variant,

@@ -14,6 +14,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from mjx_vcf.errors import UserError
+
 TELEPORT_RADIUS_M = 0.05
 """A corrective position this close to the desired goal counts as teleport-collapse (paper, §3.2)."""
 
@@ -75,8 +77,10 @@ class FailureKind(enum.StrEnum):
     """No connection could be made (DNS, refused, reset)."""
     AUTH = "auth_error"
     """HTTP 401/403: bad or missing credentials."""
+    NOT_FOUND = "not_found"
+    """HTTP 404 (Anthropic ``not_found_error``): no such model, or no API at the base URL."""
     BAD_REQUEST = "bad_request"
-    """HTTP 400/404/413/422: the request itself is wrong (model id, schema, image size)."""
+    """HTTP 400/413/422: the request itself is wrong (schema, image size)."""
     API_ERROR = "api_error"
     """Any other API error."""
     # -- local failures --
@@ -107,6 +111,40 @@ ANSWER_FAILURES: frozenset[FailureKind] = frozenset(
     }
 )
 """Failures of an answer that did arrive: these count against the parse rate."""
+
+FATAL_FAILURES: frozenset[FailureKind] = frozenset({FailureKind.AUTH, FailureKind.NOT_FOUND})
+"""Failures no retry or fallback can fix: every later call would fail the same way, so a run that
+met one would only look like a run with a bad model. They stop the run (:class:`VLMSetupError`)."""
+
+
+class VLMSetupError(UserError):
+    """The VLM endpoint refused the key or does not know the model: fatal, printed as one line."""
+
+
+def fatal_error(provider: str, model: str, kind: FailureKind | None, detail: str) -> VLMSetupError | None:
+    """The fatal error for a failure of ``kind`` (None if it is an ordinary, counted failure).
+    ``detail`` must already be scrubbed of the key (every failure message is)."""
+    if kind == FailureKind.AUTH:
+        return VLMSetupError(
+            f"the {provider} API refused the credentials for model {model} ({detail[:200]}); "
+            "check the API key (its environment variable, e.g. $ANTHROPIC_API_KEY) and its permissions"
+        )
+    if kind == FailureKind.NOT_FOUND:
+        return VLMSetupError(
+            f"the {provider} API has no model {model!r} at this endpoint ({detail[:200]}); "
+            "check --model / vlm.model and the base URL"
+        )
+    return None
+
+
+def raise_if_fatal(*results: VLMResult | None) -> None:
+    """Raise the :class:`VLMSetupError` of the first result that failed fatally (a key revoked
+    mid-run, or an endpoint no preflight could check): every later call would fail the same way."""
+    for r in results:
+        if r is not None and not r.ok:
+            fatal = fatal_error(r.provider, r.model, r.failure, r.error or "")
+            if fatal is not None:
+                raise fatal
 
 
 class ParseStatus(enum.StrEnum):
