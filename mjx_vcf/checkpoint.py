@@ -18,11 +18,15 @@ Test-only kill points (``MJX_VCF_FAULT=kill_ckpt_{write,commit,meta}@ROUND``) li
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
+import logging
 import os
 import shutil
 import sys
 import zlib
+from collections.abc import Iterator
 from typing import Any
 
 import jax
@@ -53,6 +57,45 @@ def _say(message: str) -> None:
     print(f"[checkpoint] {message}", file=sys.stderr, flush=True)
 
 
+_skipped: dict[str, str] = {}
+"""Checkpoint path -> why :func:`restore_latest` skipped it, so that :func:`save`, replacing it
+later in the same process, says what it found there."""
+
+
+_ORPHANED = ("Future exception was never retrieved", "Task exception was never retrieved")
+
+
+class _DropOrphanedReads(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith(_ORPHANED)
+
+
+@contextlib.contextmanager
+def _quiet_failed_reads() -> Iterator[None]:
+    """Drop the echoes of a failed orbax read, which otherwise bury the one ``skipping step`` line.
+
+    When a restore fails, the other pending reads of that restore fail too, after orbax closed
+    their asyncio loop: tensorstore's callbacks report ``RuntimeError('Event loop is closed')``
+    through ``sys.unraisablehook``, and asyncio logs each orphaned future as "Future exception was
+    never retrieved" when it is collected (hundreds of tracebacks for a trainer state). Only those
+    two are dropped, only while this is active; the orphans are collected before it ends."""
+    previous = sys.unraisablehook
+
+    def hook(u: Any) -> None:
+        if not (isinstance(u.exc_value, RuntimeError) and str(u.exc_value) == "Event loop is closed"):
+            previous(u)
+
+    drop = _DropOrphanedReads()
+    sys.unraisablehook = hook
+    logging.getLogger("asyncio").addFilter(drop)
+    try:
+        yield
+    finally:
+        gc.collect()  # the orphaned futures log when collected: here, while the filter is on
+        logging.getLogger("asyncio").removeFilter(drop)
+        sys.unraisablehook = previous
+
+
 def fingerprint(tree: Any) -> dict[str, str] | None:
     """``{tree path: "dtype shape crc32"}`` of every leaf; None when some array is not fully
     addressable from this process (multi-host), where a host-side checksum cannot be taken."""
@@ -72,11 +115,16 @@ def save(run_dir: str, step: int, tree: Any, meta: dict[str, Any], keep: int = 2
     root = os.path.abspath(os.path.join(run_dir, CHECKPOINT_DIR))
     path = os.path.join(root, str(step))
     if os.path.exists(path) and jax.process_index() == 0:
-        # Only a step after the one resumed from is ever saved, so this is what an interrupted
-        # save (or a checkpoint restore_latest skipped as unreadable) left behind.
-        _say(
-            f"replacing step {step} left by an interrupted save ({'complete' if is_complete(path) else 'incomplete'})"
-        )
+        # Only a step after the one resumed from is ever saved: one restore_latest skipped (say
+        # why), or one newer than the round a pack resumed from, or what an interrupted save left.
+        found = _skipped.pop(path, None)
+        if found is None:
+            found = (
+                "a complete checkpoint newer than the step resumed from"
+                if is_complete(path)
+                else "incomplete, left by an interrupted save"
+            )
+        _say(f"replacing step {step}, which held: {found}")
         shutil.rmtree(path)
     mngr = _manager(run_dir)
     faults.checkpoint_phase("write", step, root)
@@ -149,7 +197,13 @@ def restore_latest(
         raise NoCheckpointError(
             f"no checkpoint in {root}" + (f" at step <= {max_step}" if max_step is not None else "")
         )
+
+    def skip(step: int, path: str, why: str) -> None:
+        _skipped[os.path.abspath(path)] = why
+        _say(f"skipping step {step} ({path}): {why}")
+
     mngr = _manager(run_dir)
+    quiet, quieted = contextlib.ExitStack(), False
     try:
         for step in reversed(candidates):
             path = _path(run_dir, step)
@@ -159,26 +213,28 @@ def restore_latest(
                     for n in ("commit_success.txt", "meta.json")
                     if not os.path.exists(os.path.join(path, n))
                 ]
-                _say(
-                    f"skipping step {step} ({path}): incomplete, interrupted save (no {' or '.join(missing)})"
-                )
+                skip(step, path, f"incomplete, interrupted save (no {' or '.join(missing)})")
                 continue
             try:
                 with open(os.path.join(path, "meta.json")) as f:
                     meta = json.load(f)
                 tree = mngr.restore(step, args=ocp.args.StandardRestore(abstract_tree))
             except Exception as e:  # corrupt files: fall back to the previous checkpoint
-                _say(f"skipping step {step} ({path}): unreadable ({type(e).__name__}: {str(e)[:300]})")
+                if not quieted:  # from the first failed read until the manager is closed
+                    quiet.enter_context(_quiet_failed_reads())
+                    quieted = True
+                skip(step, path, f"unreadable ({type(e).__name__}: {str(e)[:300]})")
                 continue
             bad = _mismatches(tree, meta.get("checksums"))
             if bad:
-                _say(f"skipping step {step} ({path}): corrupt, checksum mismatch in {', '.join(bad[:3])}")
+                skip(step, path, f"corrupt, checksum mismatch in {', '.join(bad[:3])}")
                 continue
             if step != candidates[-1]:
                 _say(f"restored step {step}, the newest usable checkpoint")
             return step, tree, meta
     finally:
         mngr.close()
+        quiet.close()
     raise NoCheckpointError(f"no readable checkpoint among steps {candidates} in {root}")
 
 

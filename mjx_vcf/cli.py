@@ -11,6 +11,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shlex
 import shutil
 import sys
 from collections.abc import Callable
@@ -150,10 +151,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         if config.total_steps != stored.total_steps:  # the extended horizon is the run's from now on
             write_text_atomic(path, dataclasses.replace(stored, total_steps=config.total_steps).to_json())
         trainer = Trainer(config, run_dir)
+        args.run_dir = run_dir  # for main's Ctrl-C line
         summary = trainer.run(resume=True)
     else:
         config = _train_config(args)
         _claim_run_dir(config.out_dir, args.overwrite)
+        args.run_dir = config.out_dir
         summary = Trainer(config, config.out_dir).run(resume=False)
     print(json.dumps(summary, indent=2))
     return 0
@@ -185,6 +188,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         f"[demo] SAC+HER on {config.env}, seeds {list(config.seeds)}, {config.total_steps:,} steps/seed -> {config.out_dir}",
         flush=True,
     )
+    args.run_dir = config.out_dir
     summary = Trainer(config, config.out_dir).run(resume=False)
     print(json.dumps(summary, indent=2))
     return 0
@@ -383,6 +387,17 @@ def main(argv: list[str] | None = None) -> int:
     except (UserError, ConfigError) as e:
         print(f"{PREFIX}{e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        # Ctrl-C is how a run is stopped: no traceback, just how to continue it. The run keeps its
+        # last checkpoint (the interrupted chunk is redone), and 130 is the shell's SIGINT status.
+        run_dir = getattr(args, "run_dir", None)
+        hint = ""
+        if run_dir and os.path.exists(os.path.join(run_dir, "config.json")):
+            hint = f"; continue from its last checkpoint with: mjx-vcf train --resume {shlex.quote(run_dir)}"
+        elif run_dir:  # stopped while building, before the run existed: there is nothing to resume
+            hint = f"; nothing was written to {run_dir} yet: run the same command again"
+        print(f"mjx-vcf: interrupted{hint}", file=sys.stderr, flush=True)
+        return 130
     except RuntimeError as e:
         # A diverged run (non-finite values) is no bug either: one line, status 3. Only a run that
         # imported the trainer can raise it, so --help and config errors stay free of JAX imports.

@@ -207,45 +207,60 @@ def run_probe(
     heuristic = GeometricProvider(keyframes=keyframes)
     renderer = KeyframeRenderer(keyframes, {env_name: env})
     rows: list[dict[str, Any]] = []
-    for i, rec in enumerate(recs):
-        heur = heuristic.localise(rec)
-        assert heur.localisation is not None
-        loc: VLMResult | None = None
-        step = heur.localisation.step
-        if variant != "ALL":
-            loc = provider.localise(rec)
-            raise_if_fatal(loc)  # a rejected key is no model result: stop, one line
-            if loc.ok and loc.localisation is not None:
-                step = loc.localisation.step
-                metrics.record_agreement(loc.localisation.frame_index, heuristic_frame_on(loc, heur))
-        prop = provider.propose(rec, step, variant)
-        jr = None
-        if judge is not None and prop.ok and prop.proposal is not None:
-            jr = judge.judge(rec, prop.proposal)
-        raise_if_fatal(prop, jr)
-        for result, source in ((loc, provider), (prop, provider), (jr, judge)):
-            if result is not None and source is not None and source.metrics is not metrics:
-                metrics.record(result)  # (a provider sharing ``metrics`` has recorded it already)
-        verified: tuple[bool, float] | None = None
-        p = prop.proposal
-        if verify and p is not None and p.actions is not None and rec.states and p.start_step in rec.states:
-            verified = verify_actions(env, rec.states[p.start_step], p.actions)
-        steps = prop.keyframe_steps or (loc.keyframe_steps if loc is not None else ()) or heur.keyframe_steps
-        if steps and rec.states:
-            renderer.keyframes(rec, steps).save(out / "keyframes", f"ep{i:02d}_{variant}")
-        rows.append(
-            {
-                "episode": i,
-                "episode_id": rec.episode_id,
-                "final_distance": float(np.linalg.norm(rec.achieved_goal[-1] - rec.desired_goal)),
-                "heuristic": heur.to_json(),
-                "localisation": None if loc is None else loc.to_json(),
-                "proposal": prop.to_json(),
-                "judgement": None if jr is None else jr.to_json(),
-                "verified_success": None if verified is None else verified[0],
-                "verified_final_distance": None if verified is None else verified[1],
-            }
-        )
+    try:
+        for i, rec in enumerate(recs):
+            heur = heuristic.localise(rec)
+            assert heur.localisation is not None
+            loc: VLMResult | None = None
+            step = heur.localisation.step
+            if variant != "ALL":
+                loc = provider.localise(rec)
+                raise_if_fatal(loc)  # a rejected key is no model result: stop, one line
+                if loc.ok and loc.localisation is not None:
+                    step = loc.localisation.step
+                    metrics.record_agreement(loc.localisation.frame_index, heuristic_frame_on(loc, heur))
+            prop = provider.propose(rec, step, variant)
+            jr = None
+            if judge is not None and prop.ok and prop.proposal is not None:
+                jr = judge.judge(rec, prop.proposal)
+            raise_if_fatal(prop, jr)
+            for result, source in ((loc, provider), (prop, provider), (jr, judge)):
+                if result is not None and source is not None and source.metrics is not metrics:
+                    metrics.record(result)  # (a provider sharing ``metrics`` has recorded it already)
+            verified: tuple[bool, float] | None = None
+            p = prop.proposal
+            if (
+                verify
+                and p is not None
+                and p.actions is not None
+                and rec.states
+                and p.start_step in rec.states
+            ):
+                verified = verify_actions(env, rec.states[p.start_step], p.actions)
+            steps = (
+                prop.keyframe_steps or (loc.keyframe_steps if loc is not None else ()) or heur.keyframe_steps
+            )
+            if steps and rec.states:
+                renderer.keyframes(rec, steps).save(out / "keyframes", f"ep{i:02d}_{variant}")
+            rows.append(
+                {
+                    "episode": i,
+                    "episode_id": rec.episode_id,
+                    "final_distance": float(np.linalg.norm(rec.achieved_goal[-1] - rec.desired_goal)),
+                    "heuristic": heur.to_json(),
+                    "localisation": None if loc is None else loc.to_json(),
+                    "proposal": prop.to_json(),
+                    "judgement": None if jr is None else jr.to_json(),
+                    "verified_success": None if verified is None else verified[0],
+                    "verified_final_distance": None if verified is None else verified[1],
+                }
+            )
+    finally:
+        # Closed here, not by mujoco.Renderer.__del__ at exit, which fails once EGL is torn down.
+        renderer.close()
+        for p in (provider, judge):
+            if p is not None:
+                p.close()
     row = _summarise(env_name, variant, provider, model, judge, rows, metrics)
     report = ProbeReport(row=row, episodes=rows, out_dir=out)
     # results.jsonl first, summary.json last and each whole or absent: the report takes a directory

@@ -105,6 +105,10 @@ class Provider(abc.ABC):
     def judge(self, record: EpisodeRecord, proposal: Proposal) -> VLMResult:
         return self._guarded("judge", "JUDGE", record, lambda: self._judge(record, proposal))
 
+    def close(self) -> None:
+        """Release the calling thread's rendering resources (GL contexts); none by default."""
+        return None
+
     # -- to implement ---------------------------------------------------------------------------
     @abc.abstractmethod
     def _localise(self, record: EpisodeRecord) -> VLMResult: ...
@@ -205,6 +209,9 @@ class VLMProvider(Provider):
         self.renderer = renderer or KeyframeRenderer(config.keyframes, env_for)
         self.metrics = metrics
         self._max_tokens = {**DEFAULT_MAX_TOKENS, **(config.max_tokens or {})}
+
+    def close(self) -> None:
+        self.renderer.close()
 
     # -- query building (public: the batch relabeller builds queries without sending them) -------
     def build_query(

@@ -240,7 +240,9 @@ def test_kill_hooks_keep_the_previous_checkpoint_even_with_keep_1(phase, tmp_pat
     assert step == 2 and meta["env_steps"] == 200
     np.testing.assert_array_equal(restored["w"], tree["w"])
     checkpoint.save(str(run_dir), 4, tree, {"env_steps": 400}, keep=1)
-    assert "replacing step 4 left by an interrupted save (incomplete)" in capfd.readouterr().err
+    assert (
+        "replacing step 4, which held: incomplete, interrupted save (no meta.json)" in capfd.readouterr().err
+    )
     assert checkpoint.steps(str(run_dir)) == [4]
     assert checkpoint.restore_latest(str(run_dir), checkpoint.abstract(tree))[0] == 4
 

@@ -23,6 +23,7 @@ from tests.test_vlm_channel import _as_overrides
 KEY = "sk-ant-api03-AUTH-SENTINEL-0f1e2d3c4b5a69788796a5b4c3d2e1f0"
 
 ERRORS = {
+    400: ("invalid_request_error", "messages: bad request"),
     401: ("authentication_error", "invalid x-api-key"),
     403: ("permission_error", "Your API key does not have permission to use the specified resource."),
     404: ("not_found_error", "model: claude-opus-4-7"),
