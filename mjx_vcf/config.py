@@ -140,7 +140,10 @@ class TrainConfig:
     may use; 1: one). Changes speed, never a number, so it is not part of a run's identity
     (grid config hash) and a run may resume with another value."""
     total_steps: int = 500_000
-    """Env steps per seed."""
+    """Env steps per seed. Training runs in whole rounds of ``num_envs`` x the episode horizon env
+    steps per seed (800 for 16 envs x 50), so a value that is not a multiple is rounded up to the
+    next round boundary; the trainer says so in one stderr line (the run's logs, checkpoints and
+    summary then count the steps actually taken)."""
     num_envs: int = 16
     """Parallel envs per seed (the paper's protocol is 1)."""
     utd: float = 1.0
@@ -472,7 +475,9 @@ def _from_dict(cls, data: dict[str, Any]):
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - known
     if unknown:
-        raise ConfigError(f"unknown {cls.__name__} field(s): {', '.join(sorted(unknown))}")
+        raise ConfigError(
+            f"unknown {cls.__name__} field(s): {', '.join(sorted(unknown))}; valid: {', '.join(sorted(known))}"
+        )
     kwargs = {k: _coerce(hints[k], v, k) for k, v in data.items()}
     try:
         return cls(**kwargs)
@@ -489,7 +494,12 @@ def _override(obj: Any, overrides: dict[str, Any], prefix: str) -> Any:
     for key, value in overrides.items():
         head, _, rest = key.partition(".")
         if head not in known:
-            problems.append(f"unknown field {prefix}{key}" if prefix else f"unknown config field {key!r}")
+            valid = ", ".join(sorted(known))
+            problems.append(
+                f"unknown field {prefix}{key} (valid {prefix.rstrip('.')} fields: {valid})"
+                if prefix
+                else f"unknown config field {key!r} (valid: {valid})"
+            )
         elif rest:
             nested.setdefault(head, {})[rest] = value
         else:

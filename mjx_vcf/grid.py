@@ -29,6 +29,7 @@ import hashlib
 import json
 import os
 import platform
+import re
 import signal
 import subprocess
 import sys
@@ -198,10 +199,13 @@ def spec_from_dict(
     seeds = data.get("seeds", [42, 123, 999])
     if isinstance(seeds, str):
         seeds = [s for s in seeds.replace(" ", "").split(",") if s]
-    try:
-        seeds = tuple(int(s) for s in seeds)
-    except (TypeError, ValueError):
-        raise ConfigError(f"seeds: expected a list of integers, got {seeds!r}") from None
+    # Strictly integers: int() would turn 1.7 into 1 and true into 1, silently training other seeds.
+    if not isinstance(seeds, (list, tuple)) or not all(
+        (isinstance(x, int) and not isinstance(x, bool)) or (isinstance(x, str) and re.fullmatch(r"-?\d+", x))
+        for x in seeds
+    ):
+        raise ConfigError(f"seeds: expected a list of integers, got {seeds!r}")
+    seeds = tuple(int(x) for x in seeds)
     horizons: dict[str, dict[str, int]] = {}
     for method, value in _mapping(data.get("horizons"), "horizons").items():
         if method not in methods:
@@ -236,8 +240,12 @@ def spec_from_dict(
     reference = data.get("reference")
     if reference is None and source is not None:
         reference = os.path.join(os.path.dirname(source), "paper_reference.yaml")
+    name = str(data.get("name") or stem)
+    if name in (".", "..") or os.path.basename(name) != name or "\\" in name:
+        # The name is a directory under results/: a path would write outside it (name: ../x).
+        raise ConfigError(f"name: {name!r} must be one plain directory name (no '/', '\\' or '..')")
     return GridSpec(
-        name=str(data.get("name") or stem),
+        name=name,
         envs=envs,
         methods=methods,
         seeds=seeds,

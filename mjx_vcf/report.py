@@ -828,6 +828,7 @@ def _results_md(
     table1: Mapping[str, Any],
     reference: Mapping[str, Any] | None,
     channels: Sequence[ChannelCurve] = (),
+    reference_source: str | None = None,
 ) -> str:
     seeds = grid["seeds"]
     parts = [f"# Results: {grid['name']}", ""]
@@ -919,11 +920,12 @@ def _results_md(
         "",
     ]
     if reference is None:
-        parts += ["No reference file found (experiments/paper_reference.yaml): no comparison.", ""]
+        looked = grid.get("reference_file") or "none named by the grid"
+        parts += [f"No reference file found ({looked}): no comparison.", ""]
     else:
+        source = reference_source or grid.get("reference_file") or grid.get("reference_path")
         parts += [
-            f"Reference numbers from `{grid.get('reference_file') or grid.get('reference_path')}` "
-            f"({reference.get('source', 'the paper')}).",
+            f"Reference numbers from `{source}` ({reference.get('source', 'the paper')}).",
             "",
             _md_table(
                 ["paper", "method", "env", "paper horizon", "paper value", "ours", "statement"],
@@ -1050,10 +1052,20 @@ def build_report(
     reference_path: str | None = None,
 ) -> dict[str, Any]:
     """Rebuild cells.csv, summary.json, table1.csv, fig1, learning_curves and RESULTS.md; returns paths."""
+    if reference_path is not None and not os.path.isfile(reference_path):
+        raise UserError(f"--reference {reference_path}: no such file")
     grid, results = load_results(out_dir)
     seeds = grid["seeds"]
     stored_ref = os.path.join(out_dir, grid["reference_path"]) if grid.get("reference_path") else None
-    reference = load_reference(reference_path or stored_ref, grid.get("reference"))
+    ref_file = reference_path or stored_ref
+    reference = load_reference(ref_file, grid.get("reference"))
+    # RESULTS.md names the numbers' real source: the file read, else the copy kept in grid.json.
+    if reference is None:
+        reference_source = None
+    elif ref_file and os.path.exists(ref_file):
+        reference_source = reference_path or grid.get("reference_file") or stored_ref
+    else:
+        reference_source = f"the copy in grid.json of {grid.get('reference_file') or 'the grid reference'}"
     rows = [cell_row(r, seeds) for r in results]
     comparisons = [compare_reference(ref, results) for ref in (reference or {}).get("results", [])]
     averages = []
@@ -1117,7 +1129,9 @@ def build_report(
     }
     write_json_atomic(os.path.join(out_dir, "summary.json"), summary)
     paths["summary_json"] = os.path.join(out_dir, "summary.json")
-    md = _results_md(out_dir, grid, results, comparisons, averages, table1, reference, channels)
+    md = _results_md(
+        out_dir, grid, results, comparisons, averages, table1, reference, channels, reference_source
+    )
     paths["results_md"] = os.path.join(out_dir, "RESULTS.md")
     write_text_atomic(paths["results_md"], md)
     return paths

@@ -19,6 +19,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -700,6 +701,29 @@ def _last_logged_success(run_dir: str) -> list[float] | None:
     return [float(v) for v in success[-1]] if len(steps) else None
 
 
+def mujoco_warnings_to(run_dir: str) -> Callable[[], None]:
+    """Send MuJoCo's warnings (unstable physics: "Nan, Inf or huge value in QACC ...") to
+    ``run_dir/MUJOCO_LOG.TXT`` instead of MuJoCo's default, a MUJOCO_LOG.TXT in the working
+    directory plus a stdout line per warning; the first one is also one stderr line. Returns the
+    function that restores the previous handler (the handler is process-wide)."""
+    import mujoco
+
+    path = os.path.join(run_dir, "MUJOCO_LOG.TXT")
+    first = [True]
+
+    def warn(message: str) -> None:
+        with open(path, "a") as f:
+            f.write(f"{time.strftime('%a %b %d %H:%M:%S %Y')}\nWARNING: {message}\n\n")
+        if first[0]:
+            first[0] = False
+            print(f"[train] mujoco warning: {message} (this and any later ones: {path})",
+                  file=sys.stderr, flush=True)  # fmt: skip
+
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(warn)
+    return lambda: mujoco.set_mju_user_warning(previous)
+
+
 class Trainer:
     """Host loop: chunks of rounds, evaluation, logging, checkpoints, resume -- of one run, or of a
     pack of runs (:meth:`packed`) that share one Program, each with its own run directory, logs,
@@ -737,6 +761,15 @@ class Trainer:
         self.total_rounds = max(1, math.ceil(config.total_steps / p.steps_per_round))
         evals_per_ckpt = max(1, round(config.checkpoint_every / (self.rounds_per_eval * p.steps_per_round)))
         self.rounds_per_ckpt = evals_per_ckpt * self.rounds_per_eval
+        taken = self.total_rounds * p.steps_per_round
+        if taken != config.total_steps:  # rounds are whole: say how far the run really goes
+            print(
+                f"[train] total_steps {config.total_steps:,} is not a whole number of rounds of "
+                f"{p.steps_per_round:,} env steps/seed (num_envs x episode horizon): training runs "
+                f"{taken:,} env steps/seed",
+                file=sys.stderr,
+                flush=True,
+            )
         if not self._learns():
             print(
                 f"[train] warning: no gradient update will happen in {', '.join(run_dirs)}: the warm-up "
@@ -886,6 +919,7 @@ class Trainer:
                 )
         t_start = time.time()
         last_success: list[np.ndarray] | None = None
+        restore_warnings = mujoco_warnings_to(self.run_dirs[0])
         try:
             if eval_index == 0:
                 results = self._evaluate(states, 0)
@@ -965,6 +999,7 @@ class Trainer:
                         self.stopped_at_deadline = True
                         break
         finally:
+            restore_warnings()
             for log in logs:
                 log.close()
             if channel is not None:

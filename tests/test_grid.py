@@ -636,3 +636,16 @@ def test_report_names_a_vlm_channel_without_answers(tiny_grid, tmp_path):
     md = _read(os.path.join(copy, "RESULTS.md"))
     assert "**VLM channel warnings**" in md and warning in md
     assert "VLM channel warnings" not in _read(os.path.join(out, "RESULTS.md"))
+
+
+def test_report_names_the_reference_it_read(tiny_grid, tmp_path):
+    """``report --reference FILE`` compares with FILE, and RESULTS.md names FILE (not the grid's)."""
+    _, out = tiny_grid
+    copy = str(tmp_path / "out")
+    shutil.copytree(out, copy)
+    mine = tmp_path / "my_reference.yaml"
+    shutil.copy(TINY["reference"], mine)
+    assert main(["report", copy, "--reference", str(mine)]) == 0
+    md = _read(os.path.join(copy, "RESULTS.md"))
+    assert f"Reference numbers from `{mine}`" in md
+    assert f"Reference numbers from `{TINY['reference']}`" in _read(os.path.join(out, "RESULTS.md"))
