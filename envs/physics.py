@@ -203,26 +203,32 @@ class MjxPhysics:
         d = self._refresh_kinematics(d)
         return d, self._sensors(d)
 
-    def step(self, physics: Any, action: jax.Array) -> tuple[Any, Sensors]:
-        d = physics
+    def _control_and_substeps(self, d, action: jax.Array, grip_xpos: jax.Array, grip_xquat: jax.Array):
+        """gymnasium's ``_set_action`` from the gripper pose the control reads, then the
+        ``n_substeps`` ``mj_step``s (either MJX implementation)."""
         idx = self.index
         mocap_pos, mocap_quat, ctrl = fetch_control(
-            jnp,
-            action,
-            d.xpos[idx.gripper_body],
-            d.xquat[idx.gripper_body],
-            d.qpos[self._actuator_qpos],
-            self.task.block_gripper,
+            jnp, action, grip_xpos, grip_xquat, d.qpos[self._actuator_qpos], self.task.block_gripper
         )
         d = d.replace(
             mocap_pos=d.mocap_pos.at[idx.mocap_id].set(mocap_pos),
             mocap_quat=d.mocap_quat.at[idx.mocap_id].set(mocap_quat),
             ctrl=ctrl.astype(d.ctrl.dtype),
         )
-        d = jax.lax.fori_loop(0, self.task.n_substeps, lambda _, x: self._mjx.step(self.mx, x), d)
+        return jax.lax.fori_loop(0, self.task.n_substeps, lambda _, x: self._mjx.step(self.mx, x), d)
+
+    def _step_callback(self, d):
+        """gymnasium's ``_step_callback``: a blocked gripper's fingers held closed, then a
+        kinematics refresh for the observation."""
         if self.task.block_gripper:
             d = d.replace(qpos=d.qpos.at[self._fingers].set(0.0))
             d = self._refresh_kinematics(d)
+        return d
+
+    def step(self, physics: Any, action: jax.Array) -> tuple[Any, Sensors]:
+        g = self.index.gripper_body
+        d = self._control_and_substeps(physics, action, physics.xpos[g], physics.xquat[g])
+        d = self._step_callback(d)
         return d, self._sensors(d)
 
     # Fields that determine the future of an MJX state: everything mj_step reads that is not
@@ -353,26 +359,11 @@ class WarpPhysics(MjxPhysics):
         return self._compact(d, 0), sensors
 
     def step(self, physics: Any, action: jax.Array) -> tuple[Any, Sensors]:
-        idx = self.index
-        d = self._data(physics)
-        mocap_pos, mocap_quat, ctrl = fetch_control(
-            jnp,
-            action,
-            physics["grip_xpos"],
-            physics["grip_xquat"],
-            d.qpos[self._actuator_qpos],
-            self.task.block_gripper,
+        d = self._control_and_substeps(
+            self._data(physics), action, physics["grip_xpos"], physics["grip_xquat"]
         )
-        d = d.replace(
-            mocap_pos=d.mocap_pos.at[idx.mocap_id].set(mocap_pos),
-            mocap_quat=d.mocap_quat.at[idx.mocap_id].set(mocap_quat),
-            ctrl=ctrl.astype(d.ctrl.dtype),
-        )
-        d = jax.lax.fori_loop(0, self.task.n_substeps, lambda _, x: self._mjx.step(self.mx, x), d)
         overflow = physics["overflow"] | self._overflow_bits(d)
-        if self.task.block_gripper:
-            d = d.replace(qpos=d.qpos.at[self._fingers].set(0.0))
-            d = self._refresh_kinematics(d)
+        d = self._step_callback(d)
         return self._compact(d, overflow), self._sensors(d)
 
     def snapshot(self, physics: Any) -> dict[str, jax.Array]:

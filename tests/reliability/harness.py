@@ -124,3 +124,25 @@ def resumed_at(launch: Launch) -> int:
     """Env step a launch resumed from (0 when it started from scratch)."""
     m = re.search(r"resumed .* at round \d+ \(([\d,]+) env steps/seed\)", launch.stdout)
     return int(m.group(1).replace(",", "")) if m else 0
+
+
+def assert_one_line_user_error(argv: list[str], message: str, capsys, limit_s: float) -> None:
+    """``mjx-vcf argv`` fails as the CLI promises for a user's mistake: exit 2, nothing on stdout,
+    exactly one ``mjx-vcf: error:`` line naming ``message``, within ``limit_s`` (before anything
+    is built or compiled)."""
+    import time
+
+    from mjx_vcf.cli import main
+
+    t0 = time.perf_counter()
+    try:
+        rc = main(argv)
+    except SystemExit as e:  # argparse's own errors exit from parse_args
+        rc = e.code
+    elapsed = time.perf_counter() - t0
+    out, err = capsys.readouterr()
+    lines = err.strip().splitlines()
+    assert rc == 2 and out == "", (rc, out, err)
+    assert len(lines) == 1 and lines[0].startswith("mjx-vcf: error: "), err
+    assert message in lines[0], lines[0]
+    assert elapsed < limit_s, f"{argv}: {elapsed:.2f}s (must fail before anything is built or compiled)"

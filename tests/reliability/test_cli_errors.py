@@ -5,12 +5,12 @@ is compiled (each case is asserted to take well under a compile's time, in proce
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import pytest
 
 from tests.reliability.conftest import rel_config
+from tests.reliability.harness import assert_one_line_user_error
 
 TINY = ["train", "--env", "FetchReach", "--backend", "mujoco", "--steps", "400", "--num-envs", "2"]
 
@@ -140,20 +140,6 @@ CASES = {
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_user_error_is_one_line_exit_2(case, tmp_path, capsys, monkeypatch):
-    from mjx_vcf.cli import main
-
     monkeypatch.delenv("ANTHROPIC_API_KEY", raising=False)
     build, message = CASES[case]
-    argv = build(tmp_path)
-    t0 = time.perf_counter()
-    try:
-        rc = main(argv)
-    except SystemExit as e:  # argparse's own errors exit from parse_args
-        rc = e.code
-    elapsed = time.perf_counter() - t0
-    out, err = capsys.readouterr()
-    lines = err.strip().splitlines()
-    assert rc == 2 and out == "", (rc, out, err)
-    assert len(lines) == 1 and lines[0].startswith("mjx-vcf: error: "), err
-    assert message in lines[0], lines[0]
-    assert elapsed < 5.0, f"{case}: {elapsed:.2f}s (must fail before anything is compiled)"
+    assert_one_line_user_error(build(tmp_path), message, capsys, limit_s=5.0)

@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from tests.reliability.harness import child_env
+from tests.reliability.harness import assert_one_line_user_error, child_env
 
 TINY = ["train", "--env", "FetchReach", "--backend", "mujoco", "--steps", "400", "--num-envs", "2"]
 
@@ -139,22 +139,9 @@ def test_config_json_is_always_valid_json():
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_invalid_value_is_one_line_exit_2(case, capsys, monkeypatch):
-    from mjx_vcf.cli import main
-
     monkeypatch.delenv("ANTHROPIC_API_KEY", raising=False)
     argv, message = CASES[case]
-    t0 = time.perf_counter()
-    try:
-        rc = main(argv)
-    except SystemExit as e:  # argparse's own errors exit from parse_args
-        rc = e.code
-    elapsed = time.perf_counter() - t0
-    out, err = capsys.readouterr()
-    lines = err.strip().splitlines()
-    assert rc == 2 and out == "", (rc, out, err)
-    assert len(lines) == 1 and lines[0].startswith("mjx-vcf: error: "), err
-    assert message in lines[0], lines[0]
-    assert elapsed < 2.0, f"{case}: {elapsed:.2f}s (validation must not build or compile anything)"
+    assert_one_line_user_error(argv, message, capsys, limit_s=2.0)
 
 
 def test_api_key_present_passes_validation(monkeypatch):
