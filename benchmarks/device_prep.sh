@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Prepare what a GPU machine of the `device` tool needs beside its image (jax, flax, optax, chex,
+# Prepare what a bare GPU host needs beside its image (jax, flax, optax, chex,
 # orbax are there; mujoco, mujoco-mjx, trimesh, flashbax (replay_bench.py's comparison) and the
 # Fetch assets are not). Run here, in the repo root; the folders are git-ignored
 # (.git/info/exclude) and travel with `carry`.

@@ -1,4 +1,4 @@
-# The grid that fits ONE GPU session of the `device` tool (30 min of device time, 10 min per command,
+# The grid that fits ONE 30-minute GPU budget (30 min of GPU time, 10 min per command,
 # the machine kept warm between commands): the three Fetch tasks x SAC+HER, the geometric-CF
 # baseline and the oracle-CF upper bound at 50k env steps per seed, 3 seeds. verified-cf and
 # vlm-cf run too when a VLM provider is configured (--vlm-provider; ANTHROPIC_API_KEY on the
