@@ -70,6 +70,9 @@ class _DropOrphanedReads(logging.Filter):
         return not str(record.msg).startswith(_ORPHANED)
 
 
+_quiet_installed = False
+
+
 @contextlib.contextmanager
 def _quiet_failed_reads() -> Iterator[None]:
     """Drop the echoes of a failed orbax read, which otherwise bury the one ``skipping step`` line.
@@ -78,22 +81,25 @@ def _quiet_failed_reads() -> Iterator[None]:
     their asyncio loop: tensorstore's callbacks report ``RuntimeError('Event loop is closed')``
     through ``sys.unraisablehook``, and asyncio logs each orphaned future as "Future exception was
     never retrieved" when it is collected (hundreds of tracebacks for a trainer state). Only those
-    two are dropped, only while this is active; the orphans are collected before it ends."""
-    previous = sys.unraisablehook
+    two are dropped. They are installed before a restore's first read (the siblings of a failing
+    read echo while it is still failing) and stay for the rest of the process: tensorstore's
+    callbacks can still fire on its own threads after the restore returned (about one run in four
+    leaked such lines when the filters came on at the first failure and went off at the end)."""
+    global _quiet_installed
+    if not _quiet_installed:
+        previous = sys.unraisablehook
 
-    def hook(u: Any) -> None:
-        if not (isinstance(u.exc_value, RuntimeError) and str(u.exc_value) == "Event loop is closed"):
-            previous(u)
+        def hook(u: Any) -> None:
+            if not (isinstance(u.exc_value, RuntimeError) and str(u.exc_value) == "Event loop is closed"):
+                previous(u)
 
-    drop = _DropOrphanedReads()
-    sys.unraisablehook = hook
-    logging.getLogger("asyncio").addFilter(drop)
+        sys.unraisablehook = hook
+        logging.getLogger("asyncio").addFilter(_DropOrphanedReads())
+        _quiet_installed = True
     try:
         yield
     finally:
-        gc.collect()  # the orphaned futures log when collected: here, while the filter is on
-        logging.getLogger("asyncio").removeFilter(drop)
-        sys.unraisablehook = previous
+        gc.collect()  # the orphaned futures log when collected: most of them here
 
 
 def fingerprint(tree: Any) -> dict[str, str] | None:
@@ -203,7 +209,9 @@ def restore_latest(
         _say(f"skipping step {step} ({path}): {why}")
 
     mngr = _manager(run_dir)
-    quiet, quieted = contextlib.ExitStack(), False
+    quiet = contextlib.ExitStack()
+    # On before the first read: a failed read's sibling reads echo while it is still failing.
+    quiet.enter_context(_quiet_failed_reads())
     try:
         for step in reversed(candidates):
             path = _path(run_dir, step)
@@ -220,9 +228,6 @@ def restore_latest(
                     meta = json.load(f)
                 tree = mngr.restore(step, args=ocp.args.StandardRestore(abstract_tree))
             except Exception as e:  # corrupt files: fall back to the previous checkpoint
-                if not quieted:  # from the first failed read until the manager is closed
-                    quiet.enter_context(_quiet_failed_reads())
-                    quieted = True
                 skip(step, path, f"unreadable ({type(e).__name__}: {str(e)[:300]})")
                 continue
             bad = _mismatches(tree, meta.get("checksums"))
