@@ -143,14 +143,20 @@ class MjxPhysics:
     def __init__(self, model: mujoco.MjModel, task: TaskSpec, index: ModelIndex, snapshot: Snapshot):
         from mujoco import mjx
 
+        self._bind(model, task, index, snapshot)
+        self.mx = mjx.put_model(model)
+        # mj_resetData's defaults, built once on the host; reset() only overwrites a few fields.
+        self._reset_template = mjx.make_data(self.mx)
+
+    def _bind(self, model: mujoco.MjModel, task: TaskSpec, index: ModelIndex, snapshot: Snapshot) -> None:
+        """What both MJX implementations keep of the model: it, the task, the ids and addresses."""
+        from mujoco import mjx
+
         self._mjx = mjx
         self.model = model
         self.task = task
         self.index = index
         self.setup = snapshot
-        self.mx = mjx.put_model(model)
-        # mj_resetData's defaults, built once on the host; reset() only overwrites a few fields.
-        self._reset_template = mjx.make_data(self.mx)
         self._fingers = np.asarray(index.finger_qpos_adr)
         self._finger_dofs = np.asarray(index.finger_dof_adr)
         self._actuator_qpos = np.asarray(index.actuator_qpos_adr, dtype=np.int32)
@@ -312,12 +318,8 @@ class WarpPhysics(MjxPhysics):
 
         warp.config.quiet = True  # one line per loaded kernel module otherwise
 
-        self._mjx = mjx
+        self._bind(model, task, index, snapshot)
         self._warp_smooth = warp_smooth
-        self.model = model
-        self.task = task
-        self.index = index
-        self.setup = snapshot
         self.max_worlds = int(max_worlds)
         self.nconmax_per_world = int(mjw_io._default_nconmax(model))
         # 2x MuJoCo Warp's guess: Fetch contact states reach ~72 rows (C MuJoCo 63) over its default 64.
@@ -330,9 +332,6 @@ class WarpPhysics(MjxPhysics):
             naconmax=self.nconmax_per_world * self.max_worlds,
             njmax=self.njmax_per_world,
         )
-        self._fingers = np.asarray(index.finger_qpos_adr)
-        self._finger_dofs = np.asarray(index.finger_dof_adr)
-        self._actuator_qpos = np.asarray(index.actuator_qpos_adr, dtype=np.int32)
 
     def _refresh_kinematics(self, d):
         # mjx.com_pos is JAX-only; MJX's Warp module has its own (cdof, subtree_com for the Jacobians).
