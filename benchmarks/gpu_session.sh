@@ -31,7 +31,7 @@ for part in ${1//,/ }; do
   case "$part" in
     push)  # issue 3: FetchPush SAC+HER to 500k steps/seed, 3 seeds vmapped; one round per
       # evaluation, so the log separates compile, the warm-up round (physics + acting) and learning
-      job push 300 555 python3 -m mjx_vcf.train --env FetchPush --method her --steps 500000 --num-envs "$n" \
+      job push 300 555 python3 -m mjx_vcf train --env FetchPush --method her --steps 500000 --num-envs "$n" \
         --seeds 42,123,999 --out "/tmp/runs/push_her_n$n" --set tensorboard=false --set progress=false \
         --set eval_every=$((n * 50)) --set checkpoint_every=1000000000 ;;
     verifier)  # issue 6: batched verifier vs the serial C-MuJoCo baseline (Fetch's Newton 100/50)
@@ -44,7 +44,7 @@ for part in ${1//,/ }; do
       job verifier10 150 240 python3 benchmarks/verifier_bench.py --backend mjx --totals 1024,16384 --repeats 1 \
         --solver-iterations 10 --ls-iterations 10 --out "$OUT/solver10" ;;
     push10)  # issue 3: the Push run under the solver cap 10/10 (only once `sweep` showed MJX parity)
-      job push10 300 555 python3 -m mjx_vcf.train --env FetchPush --method her --steps 500000 --num-envs "$n" \
+      job push10 300 555 python3 -m mjx_vcf train --env FetchPush --method her --steps 500000 --num-envs "$n" \
         --seeds 42,123,999 --out "/tmp/runs/push_her_n${n}_solver10" --set tensorboard=false --set progress=false \
         --set eval_every=$((n * 50)) --set checkpoint_every=1000000000 --set solver_iterations=10 \
         --set ls_iterations=10 ;;
@@ -79,7 +79,7 @@ for part in ${1//,/ }; do
       job warpparity 100 330 python3 benchmarks/warp_parity.py --tasks all --episodes 200 \
         --backends "${WARP_PARITY_BACKENDS:-warp}" --solvers 100/50,10/10 --out "$OUT" ;;
     pushwarp)  # the 500k x 3-seed FetchPush SAC+HER run on the warp backend
-      job pushwarp 200 580 python3 -m mjx_vcf.train --env FetchPush --method her --steps 500000 --num-envs "$n" \
+      job pushwarp 200 580 python3 -m mjx_vcf train --env FetchPush --method her --steps 500000 --num-envs "$n" \
         --seeds 42,123,999 --backend warp --out "/tmp/runs/push_her_warp_n$n" --set tensorboard=false \
         --set progress=false --set eval_every=$((n * 50)) --set checkpoint_every=1000000000 ;;
     verifierwarp)  # the batched verifier on warp

@@ -3,7 +3,7 @@
 Phases (``--phases``, default all):
 
 * ``kill``: one training run launched again and again on the same run directory (the real CLI,
-  ``python -m mjx_vcf.train --resume RUN``), each launch SIGKILLed at a random point: at a random
+  ``python -m mjx_vcf train --resume RUN``), each launch SIGKILLed at a random point: at a random
   moment of training, or by the ``MJX_VCF_FAULT`` checkpoint hooks (while orbax writes, after its
   commit, before ``meta.json``'s rename) at a random future checkpoint; then run to the end and
   compared with an uninterrupted run of the same config. Records the work each kill cost (must be

@@ -18,19 +18,8 @@ from collections.abc import Callable
 from typing import Any
 
 from mjx_vcf.config import TrainConfig, apply_overrides
-from mjx_vcf.errors import PREFIX, ConfigError, OneLineParser, UserError, check_output_dir
+from mjx_vcf.errors import PREFIX, ConfigError, OneLineParser, UserError, check_output_dir, parse_set
 from mjx_vcf.runlog import clear_logs, write_text_atomic
-
-
-def parse_set(items: list[str]) -> dict[str, Any]:
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise UserError(f"--set expects key=value, got {item!r}")
-        out[key.strip()] = value.strip()
-    return out
-
 
 TRAIN_FLAGS = (
     ("env", "env"),

@@ -50,3 +50,14 @@ def check_output_dir(path: str, flag: str) -> None:
         parent = os.path.dirname(parent)
     if not os.path.isdir(parent) or not os.access(parent, os.W_OK | os.X_OK):
         raise UserError(f"{flag} {path}: {parent} is not a writable directory")
+
+
+def parse_set(items: list[str]) -> dict[str, str]:
+    """``--set key=value`` items as ``{key: value}`` (values stay strings: the config parses them)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UserError(f"--set expects key=value, got {item!r}")
+        out[key.strip()] = value.strip()
+    return out

@@ -41,9 +41,8 @@ from typing import Any
 
 import yaml
 
-from mjx_vcf.cli import UserError, parse_set
 from mjx_vcf.config import ConfigError
-from mjx_vcf.errors import check_output_dir
+from mjx_vcf.errors import UserError, check_output_dir, parse_set
 from mjx_vcf.runlog import clear_logs, format_seconds, read_summary, write_json_atomic, write_text_atomic
 
 GRID_FILE = "grid.json"

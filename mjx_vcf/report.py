@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from mjx_vcf.cli import UserError
+from mjx_vcf.errors import UserError
 from mjx_vcf.grid import NOT_RUN_VLM, cell_status, format_steps, load_grid, read_runs
 from mjx_vcf.runlog import (
     atomic_path,

@@ -1044,14 +1044,4 @@ def train(config: TrainConfig, run_dir: str | None = None, resume: bool = False)
     return Trainer(config, run_dir).run(resume=resume)
 
 
-def main(argv: list[str] | None = None) -> int:
-    from mjx_vcf.cli import main as cli_main
-
-    return cli_main(["train", *(argv if argv is not None else sys.argv[1:])])
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
-
-
 __all__ = ["Program", "Progress", "SeedState", "Trainer", "TrainingDiverged", "train"]

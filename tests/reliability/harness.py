@@ -47,13 +47,13 @@ def write_run_config(run_dir: Path, config: TrainConfig) -> None:
 
 
 class Launch:
-    """One ``python -m mjx_vcf.train --resume RUN_DIR`` child, with its output captured to files."""
+    """One ``python -m mjx_vcf train --resume RUN_DIR`` child, with its output captured to files."""
 
     def __init__(self, run_dir: Path, tag: str, platform: str | None = "cpu", **env: str):
         self.run_dir = run_dir
         self.out = run_dir.parent / f"{run_dir.name}.{tag}.out"
         self.err = run_dir.parent / f"{run_dir.name}.{tag}.err"
-        cmd = [sys.executable, "-m", "mjx_vcf.train", "--resume", str(run_dir)]
+        cmd = [sys.executable, "-m", "mjx_vcf", "train", "--resume", str(run_dir)]
         self.started = time.time()
         # cwd: the run's parent, since MuJoCo writes MUJOCO_LOG.TXT into the cwd on unstable physics.
         with open(self.out, "w") as out, open(self.err, "w") as err:

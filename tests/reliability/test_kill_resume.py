@@ -1,7 +1,7 @@
 """SIGKILL at chosen and random points of a real training run, then ``--resume``; corrupted and
 partial checkpoint directories.
 
-The run is the real CLI (``python -m mjx_vcf.train --resume RUN_DIR``) in a child process,
+The run is the real CLI (``python -m mjx_vcf train --resume RUN_DIR``) in a child process,
 launched four times on one run directory that starts as a kill after orbax's commit of the first
 checkpoint leaves it: stopped by an injected NaN observation; killed while orbax writes (the
 test-only ``MJX_VCF_FAULT`` hooks of mjx_vcf.faults); killed at a random moment; run to the end.
