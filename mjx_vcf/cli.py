@@ -184,9 +184,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_vlm(args: argparse.Namespace) -> int:
-    from mjx_vcf.vlm import probe
+    from mjx_vcf.experiments import vlm_probe
 
-    return int(probe.main(args.args) or 0)
+    return int(vlm_probe.main(args.args) or 0)
 
 
 def _read_run_config(run_dir: str, flag: str = "") -> tuple[str, dict[str, Any]]:

@@ -338,7 +338,7 @@ def _vlm_problems(v: VLMSettings, needed: bool) -> list[str]:
     will call it, a missing API key or cassette. Imports the factory only when a provider is set."""
     import os
 
-    from mjx_vcf.vlm.factory import PROVIDERS
+    from mjx_vcf.vlm.providers.factory import PROVIDERS
 
     if v.provider not in PROVIDERS:
         return [f"vlm.provider {v.provider!r} unknown; valid: {', '.join(PROVIDERS)}"]

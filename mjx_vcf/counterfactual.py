@@ -26,9 +26,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mjx_vcf import verifier
+from mjx_vcf import geometric, verifier
 from mjx_vcf.replay import buffer
-from mjx_vcf.vlm import geometric
 
 CHANNELS = ("none", "verified", "action-unverified", "goal")
 PROPOSERS = ("oracle", "geometric", "vlm")

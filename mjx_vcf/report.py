@@ -422,7 +422,7 @@ def load_reference(path: str | None, fallback: Mapping[str, Any] | None) -> dict
 
 @dataclasses.dataclass(frozen=True)
 class ProbeRun:
-    """One ``python -m mjx_vcf.vlm.probe`` output directory (summary.json row + results.jsonl)."""
+    """One ``python -m mjx_vcf.experiments.vlm_probe`` output directory (summary.json row + results.jsonl)."""
 
     path: str
     row: dict[str, Any]
@@ -467,7 +467,7 @@ def _judged(ep: Mapping[str, Any], key: str) -> float | None:
 
 def table1_rows(runs: Sequence[ProbeRun]) -> list[dict[str, Any]]:
     """One row per (variant, provider, model, judge), episodes pooled over envs and runs."""
-    from mjx_vcf.vlm.types import TELEPORT_RADIUS_M
+    from mjx_vcf.vlm.core.types import TELEPORT_RADIUS_M
 
     groups: dict[tuple[str, str, str, str], list[ProbeRun]] = {}
     for run in runs:
@@ -972,7 +972,7 @@ def _table1_section(
     if not rows:
         looked = ", ".join(f"`{d}`" for d in probe_dirs) or "(no directories given)"
         lines.append(
-            f"No probe data: no `python -m mjx_vcf.vlm.probe` output under {looked}. Run the probe "
+            f"No probe data: no `python -m mjx_vcf.experiments.vlm_probe` output under {looked}. Run the probe "
             "(`--out` one of those directories, or pass `mjx-vcf report DIR --probes PROBE_DIR`) to fill "
             "this table."
         )

@@ -3,8 +3,8 @@ in, without training ever waiting for a VLM.
 
 Per chunk of rounds the training program emits a few failed episodes per seed (observations,
 actions and a physics snapshot at every step). :class:`HostVLMChannel` turns the ones the call
-gate admits into :class:`~mjx_vcf.vlm.types.EpisodeRecord` s (keyframes are rendered from lazily
-forked States) and submits them to a :class:`~mjx_vcf.vlm.worker.VLMWorkerPool`. Finished jobs are
+gate admits into :class:`~mjx_vcf.vlm.core.types.EpisodeRecord` s (keyframes are rendered from lazily
+forked States) and submits them to a :class:`~mjx_vcf.vlm.runtime.worker.VLMWorkerPool`. Finished jobs are
 polled between chunks and applied on device by one jitted function (the device-side queue):
 
 * the localised failure step becomes the episode's Semantic-PER window (dropped, and counted, if
@@ -34,6 +34,13 @@ from flax import struct
 
 from mjx_vcf import verifier
 from mjx_vcf.replay import buffer, sampling
+from mjx_vcf.vlm.core.metrics import VLMMetrics
+from mjx_vcf.vlm.core.types import EpisodeRecord, raise_if_fatal
+from mjx_vcf.vlm.providers.anthropic_backend import AnthropicConfig
+from mjx_vcf.vlm.providers.factory import make_provider, preflight
+from mjx_vcf.vlm.providers.pricing import CostGuard
+from mjx_vcf.vlm.runtime.gate import CallGate, GateConfig
+from mjx_vcf.vlm.runtime.worker import PipelineConfig, VLMWorkerPool
 
 
 @struct.dataclass
@@ -172,10 +179,6 @@ class HostVLMChannel:
     """Gate -> worker pool -> device queue, between training chunks."""
 
     def __init__(self, program: Any, metrics_sink: Any = None):
-        from mjx_vcf.vlm import CallGate, GateConfig, PipelineConfig, VLMMetrics, VLMWorkerPool, make_provider
-        from mjx_vcf.vlm.factory import preflight
-        from mjx_vcf.vlm.pricing import CostGuard
-
         c = program.config
         v = c.vlm
         self.program = program
@@ -183,8 +186,6 @@ class HostVLMChannel:
         self.metrics = VLMMetrics()
         self.guard = CostGuard(per_call_cap_usd=v.per_call_cap_usd, run_budget_usd=v.budget_usd)
         self.gate = CallGate(GateConfig(success_threshold=v.min_success), self.guard)
-        from mjx_vcf.vlm.anthropic_backend import AnthropicConfig
-
         provider = make_provider(
             v.provider,
             v.model,
@@ -240,8 +241,6 @@ class HostVLMChannel:
                         self.counts["gated_out"] += 1
 
     def _submit(self, out: VLMOut, r: int, s: int, i: int) -> None:
-        from mjx_vcf.vlm import EpisodeRecord
-
         ep = {
             "obs": np.asarray(out.obs[r, s, i]),
             "achieved_goal": np.asarray(out.achieved_goal[r, s, i]),
@@ -277,9 +276,7 @@ class HostVLMChannel:
     # -- back into the replay buffers -------------------------------------------------------------
     def apply(self, states: Any, key: jax.Array) -> tuple[Any, dict[str, float]]:
         """Poll finished jobs and write them on device; never blocks on a VLM. Raises
-        :class:`~mjx_vcf.vlm.types.VLMSetupError` on a rejected key or unknown model."""
-        from mjx_vcf.vlm.types import raise_if_fatal
-
+        :class:`~mjx_vcf.vlm.core.types.VLMSetupError` on a rejected key or unknown model."""
         results = self.pool.poll()
         if not results:
             return states, {}

@@ -468,7 +468,7 @@ def _probe_run(root, name: str, variant: str, provider: str, model: str, dists, 
 
 
 def test_table1_from_probe_outputs_with_fisher(tmp_path):
-    from mjx_vcf.vlm import probe
+    from mjx_vcf.experiments import vlm_probe
 
     _probe_run(
         tmp_path,
@@ -490,7 +490,7 @@ def test_table1_from_probe_outputs_with_fisher(tmp_path):
     )
     # One real probe output (geometric rules, no judge), so the reader follows the probe's format.
     assert (
-        probe.main(
+        vlm_probe.main(
             [
                 "--env",
                 "FetchPush",

@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from mjx_vcf.vlm.pricing import ANTHROPIC_PRICES, lookup_price
-from mjx_vcf.vlm.types import Usage
+from mjx_vcf.vlm.core.types import Usage
+from mjx_vcf.vlm.providers.pricing import ANTHROPIC_PRICES, lookup_price
 
 MODES = (
     "ok",

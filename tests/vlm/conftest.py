@@ -13,14 +13,10 @@ import httpx2
 import numpy as np
 import pytest
 
-from mjx_vcf.vlm import (
-    AnthropicBackend,
-    AnthropicConfig,
-    EpisodeRecord,
-    QueryConfig,
-    VLMMetrics,
-    VLMProvider,
-)
+from mjx_vcf.vlm.core.metrics import VLMMetrics
+from mjx_vcf.vlm.core.types import EpisodeRecord
+from mjx_vcf.vlm.providers.anthropic_backend import AnthropicBackend, AnthropicConfig
+from mjx_vcf.vlm.providers.provider import QueryConfig, VLMProvider
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "vlm"
 API_KEY = "sk-ant-api03-TESTONLY-do-not-leak-0123456789abcdef"

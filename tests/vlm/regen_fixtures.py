@@ -22,8 +22,8 @@ def fixture_entry() -> dict:
     sys.path.insert(0, str(HERE))
     from conftest import load_fixture, synthetic_record  # type: ignore[import-not-found]
 
-    from mjx_vcf.vlm import QueryConfig, VLMProvider
-    from mjx_vcf.vlm.query import RawAnswer
+    from mjx_vcf.vlm.core.query import RawAnswer
+    from mjx_vcf.vlm.providers.provider import QueryConfig, VLMProvider
 
     class _Unused:
         provider, model = PROVIDER, MODEL

@@ -15,22 +15,13 @@ import httpx2
 import numpy as np
 import pytest
 
-from mjx_vcf.vlm import (
-    AnthropicBackend,
-    AnthropicConfig,
-    CachedBackend,
-    CallGate,
-    CassetteBackend,
-    FailureKind,
-    GateConfig,
-    MissingAPIKeyError,
-    ModelPrice,
-    ParseStatus,
-    QueryConfig,
-    VLMMetrics,
-    VLMProvider,
-)
-from mjx_vcf.vlm.pricing import ANTHROPIC_PRICES, lookup_price
+from mjx_vcf.vlm.core.metrics import VLMMetrics
+from mjx_vcf.vlm.core.types import FailureKind, ParseStatus
+from mjx_vcf.vlm.providers.anthropic_backend import AnthropicBackend, AnthropicConfig, MissingAPIKeyError
+from mjx_vcf.vlm.providers.pricing import ANTHROPIC_PRICES, ModelPrice, lookup_price
+from mjx_vcf.vlm.providers.provider import QueryConfig, VLMProvider
+from mjx_vcf.vlm.providers.store import CachedBackend, CassetteBackend
+from mjx_vcf.vlm.runtime.gate import CallGate, GateConfig
 
 from .conftest import (
     API_KEY,
@@ -140,7 +131,7 @@ def test_bad_answers_fall_back_to_typed_failures(
     provider = anthropic_provider(MockAPI(fixture), metrics=metrics)
     record = synthetic_record()
     if variant == "JUDGE":
-        from mjx_vcf.vlm import Proposal
+        from mjx_vcf.vlm.core.types import Proposal
 
         result = provider.judge(record, Proposal("ACTION", 30, actions=np.zeros((2, 4), np.float32)))
     else:

@@ -7,21 +7,13 @@ import time
 
 import pytest
 
-from mjx_vcf.vlm import (
-    CallGate,
-    CostGuard,
-    EpisodeRecord,
-    FailureKind,
-    GateConfig,
-    ModelPrice,
-    PipelineConfig,
-    Provider,
-    VLMMetrics,
-    VLMResult,
-    VLMWorkerPool,
-)
-from mjx_vcf.vlm.local import GeometricProvider
-from mjx_vcf.vlm.types import Localisation, Proposal
+from mjx_vcf.vlm.core.metrics import VLMMetrics
+from mjx_vcf.vlm.core.types import EpisodeRecord, FailureKind, Localisation, Proposal, VLMResult
+from mjx_vcf.vlm.providers.local import GeometricProvider
+from mjx_vcf.vlm.providers.pricing import CostGuard, ModelPrice
+from mjx_vcf.vlm.providers.provider import Provider
+from mjx_vcf.vlm.runtime.gate import CallGate, GateConfig
+from mjx_vcf.vlm.runtime.worker import PipelineConfig, VLMWorkerPool
 
 from .conftest import synthetic_record
 

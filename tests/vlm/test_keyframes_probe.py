@@ -12,17 +12,17 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from mjx_vcf.vlm import (
-    EpisodeRecord,
-    FailureKind,
+from mjx_vcf.experiments.vlm_probe import collect_failed_episodes, run_probe
+from mjx_vcf.vlm.core.keyframes import (
+    TARGET_RGBA,
     KeyframeConfig,
     KeyframeRenderer,
-    OracleProvider,
-    QueryConfig,
     even_steps,
+    steps_including,
 )
-from mjx_vcf.vlm.keyframes import TARGET_RGBA, steps_including
-from mjx_vcf.vlm.probe import collect_failed_episodes, run_probe
+from mjx_vcf.vlm.core.types import EpisodeRecord, FailureKind
+from mjx_vcf.vlm.providers.local import OracleProvider
+from mjx_vcf.vlm.providers.provider import QueryConfig
 
 from .conftest import MockAPI, anthropic_provider
 
@@ -87,7 +87,7 @@ def test_oracle_forks_the_state(push_records) -> None:
 
 def test_probe_geometric(push_records, tmp_path) -> None:
     env, records = push_records
-    from mjx_vcf.vlm.local import GeometricProvider
+    from mjx_vcf.vlm.providers.local import GeometricProvider
 
     report = run_probe(
         "FetchPush", "ACTION", GeometricProvider(), episodes=2, records=records, out_dir=tmp_path, env=env
@@ -133,7 +133,7 @@ def test_probe_anthropic_with_judge(push_records, tmp_path, api_key: str) -> Non
 
 
 def test_probe_cli(tmp_path, capsys) -> None:
-    from mjx_vcf.vlm.probe import main
+    from mjx_vcf.experiments.vlm_probe import main
 
     assert (
         main(

@@ -6,7 +6,9 @@ import json
 
 import httpx2
 
-from mjx_vcf.vlm import FailureKind, OpenAICompatBackend, OpenAICompatConfig, QueryConfig, VLMProvider
+from mjx_vcf.vlm.core.types import FailureKind
+from mjx_vcf.vlm.providers.openai_backend import OpenAICompatBackend, OpenAICompatConfig
+from mjx_vcf.vlm.providers.provider import QueryConfig, VLMProvider
 
 from .conftest import MockAPI, fixture_response, synthetic_record
 

@@ -9,9 +9,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mjx_vcf.vlm import PromptLibrary, Proposal, QueryConfig, VLMProvider, default_library
-from mjx_vcf.vlm.prompts import DEFAULT_PROMPTS_DIR, TEMPLATE_FILES, format_vec
-from mjx_vcf.vlm.query import RawAnswer
+from mjx_vcf.vlm.core.prompts import (
+    DEFAULT_PROMPTS_DIR,
+    TEMPLATE_FILES,
+    PromptLibrary,
+    default_library,
+    format_vec,
+)
+from mjx_vcf.vlm.core.query import RawAnswer
+from mjx_vcf.vlm.core.types import Proposal
+from mjx_vcf.vlm.providers.provider import QueryConfig, VLMProvider
 
 from .conftest import synthetic_record
 

@@ -9,9 +9,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mjx_vcf.vlm import FailureKind, ParsePolicy, ParseStatus, answer_schema, parse_answer
-from mjx_vcf.vlm.schemas import validate
-from mjx_vcf.vlm.types import PROPOSAL_VARIANTS
+from mjx_vcf.vlm.core.schemas import ParsePolicy, answer_schema, parse_answer, validate
+from mjx_vcf.vlm.core.types import PROPOSAL_VARIANTS, FailureKind, ParseStatus
 
 K = 5
 VALID = {

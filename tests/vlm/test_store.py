@@ -6,16 +6,10 @@ import json
 
 import pytest
 
-from mjx_vcf.vlm import (
-    AnthropicBackend,
-    AnthropicConfig,
-    CachedBackend,
-    CassetteBackend,
-    CassetteMiss,
-    FailureKind,
-    QueryConfig,
-    VLMProvider,
-)
+from mjx_vcf.vlm.core.types import FailureKind
+from mjx_vcf.vlm.providers.anthropic_backend import AnthropicBackend, AnthropicConfig
+from mjx_vcf.vlm.providers.provider import QueryConfig, VLMProvider
+from mjx_vcf.vlm.providers.store import CachedBackend, CassetteBackend, CassetteMiss
 
 from .conftest import FIXTURES, MockAPI, synthetic_record
 

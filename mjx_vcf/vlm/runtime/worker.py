@@ -8,7 +8,7 @@ optionally judge. Every result carries the episode's ``slot`` and ``episode_id``
 buffer can drop results whose slot has since been overwritten.
 
 Threads, not processes: the work is network-bound (seconds per call) and the GIL is released
-while waiting; rendering creates one GL context per worker thread (see :mod:`~mjx_vcf.vlm.keyframes`).
+while waiting; rendering creates one GL context per worker thread (see :mod:`~mjx_vcf.vlm.core.keyframes`).
 """
 
 from __future__ import annotations
@@ -19,12 +19,12 @@ import dataclasses
 import threading
 import time
 
-from mjx_vcf.vlm.keyframes import nearest_frame
-from mjx_vcf.vlm.local import GeometricProvider
-from mjx_vcf.vlm.metrics import VLMMetrics
-from mjx_vcf.vlm.provider import Provider
-from mjx_vcf.vlm.redact import logger, scrub
-from mjx_vcf.vlm.types import EpisodeRecord, FailureKind, VLMResult
+from mjx_vcf.vlm.core.keyframes import nearest_frame
+from mjx_vcf.vlm.core.metrics import VLMMetrics
+from mjx_vcf.vlm.core.types import EpisodeRecord, FailureKind, VLMResult
+from mjx_vcf.vlm.providers.local import GeometricProvider
+from mjx_vcf.vlm.providers.provider import Provider
+from mjx_vcf.vlm.providers.redact import logger, scrub
 
 
 @dataclasses.dataclass(frozen=True)

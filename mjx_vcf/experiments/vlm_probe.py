@@ -1,9 +1,10 @@
 """The prompt-variant probe (paper Table 1): query a provider on failed Fetch episodes and score it.
 
-``python -m mjx_vcf.vlm.probe --env FetchPush --variant ACTION --provider anthropic \\
+``mjx-vcf vlm probe --env FetchPush --variant ACTION --provider anthropic \\
     --model claude-opus-4-7 --episodes 6 --judge-provider anthropic --judge-model claude-opus-4-7``
 
-(the future ``mjx-vcf vlm probe`` subcommand). It generates failed episodes with the C-MuJoCo
+(or ``python -m mjx_vcf.experiments.vlm_probe ...``, the same arguments). An experiment built on
+the VLM layer (:mod:`mjx_vcf.vlm`), not part of it: nothing in training imports it. It generates failed episodes with the C-MuJoCo
 backend (a random policy, the scripted controller with action noise, or any callable policy,
 e.g. a checkpoint's), localises each, asks for a ``variant`` proposal, optionally has a judge score
 it, verifies action proposals in a fork of the env (the verified-CF acceptance test), and prints
@@ -27,14 +28,17 @@ from typing import Any
 import numpy as np
 
 from envs.tasks import TASKS
-from mjx_vcf.errors import OneLineParser, UserError, check_output_dir
+from mjx_vcf.errors import PREFIX, ConfigError, OneLineParser, UserError, check_output_dir
 from mjx_vcf.runlog import write_json_atomic, write_text_atomic
-from mjx_vcf.vlm.keyframes import KeyframeConfig, KeyframeRenderer
-from mjx_vcf.vlm.local import GeometricProvider
-from mjx_vcf.vlm.metrics import VLMMetrics
-from mjx_vcf.vlm.provider import Provider, QueryConfig
-from mjx_vcf.vlm.types import PROPOSAL_VARIANTS, EpisodeRecord, VLMResult, canonical_task, raise_if_fatal
-from mjx_vcf.vlm.worker import heuristic_frame_on
+from mjx_vcf.vlm.core.keyframes import KeyframeConfig, KeyframeRenderer
+from mjx_vcf.vlm.core.metrics import VLMMetrics
+from mjx_vcf.vlm.core.types import PROPOSAL_VARIANTS, EpisodeRecord, VLMResult, canonical_task, raise_if_fatal
+from mjx_vcf.vlm.providers.anthropic_backend import MissingAPIKeyError
+from mjx_vcf.vlm.providers.factory import PROVIDERS, make_provider, preflight
+from mjx_vcf.vlm.providers.local import GeometricProvider
+from mjx_vcf.vlm.providers.pricing import CostGuard
+from mjx_vcf.vlm.providers.provider import Provider, QueryConfig
+from mjx_vcf.vlm.runtime.worker import heuristic_frame_on
 
 PolicyFn = Callable[[dict[str, np.ndarray], np.random.Generator], np.ndarray]
 """``policy(obs_dict, rng) -> action [4]`` used to generate episodes (e.g. a loaded checkpoint)."""
@@ -317,10 +321,6 @@ def _summarise(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from mjx_vcf.vlm.anthropic_backend import MissingAPIKeyError
-    from mjx_vcf.vlm.factory import PROVIDERS, make_provider, preflight
-    from mjx_vcf.vlm.pricing import CostGuard
-
     ap = OneLineParser(prog="mjx-vcf vlm probe", description=__doc__.split("\n\n")[0])
     ap.add_argument("--env", default="FetchPush")
     ap.add_argument("--variant", default="ACTION", choices=PROPOSAL_VARIANTS)
@@ -409,6 +409,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from mjx_vcf.cli import main as cli_main  # its error handling; cli imports this module lazily
-
-    raise SystemExit(cli_main(["vlm", "probe", *sys.argv[1:]]))
+    # User errors and Ctrl-C as one line, as ``mjx-vcf vlm probe`` prints them (exit 2 / 130),
+    # handled here: the CLI imports this module, so this module does not import the CLI.
+    try:
+        status = main(sys.argv[1:])
+    except (UserError, ConfigError) as e:
+        print(f"{PREFIX}{e}", file=sys.stderr)
+        status = 2
+    except KeyboardInterrupt:
+        print("mjx-vcf: interrupted", file=sys.stderr, flush=True)
+        status = 130
+    raise SystemExit(status)

@@ -1,15 +1,15 @@
 """The provider interface, and the provider that asks a language model through a backend.
 
 Every provider (VLM-backed or rule-based) answers the same four calls, each returning a
-:class:`~mjx_vcf.vlm.types.VLMResult` and never raising:
+:class:`~mjx_vcf.vlm.core.types.VLMResult` and never raising:
 
 * ``localise(record)`` -> where the failure became inevitable;
 * ``propose(record, failure_step, variant)`` -> a counterfactual (``propose_actions`` and
   ``propose_goal`` are the ACTION and ACHIEVED_GOAL/ALL shorthands);
 * ``judge(record, proposal)`` -> plausibility and goal-progress scores.
 
-:class:`VLMProvider` renders keyframes and prompts into a :class:`~mjx_vcf.vlm.query.Query`,
-sends it through a :class:`~mjx_vcf.vlm.query.Backend` (Anthropic, OpenAI-compatible, possibly
+:class:`VLMProvider` renders keyframes and prompts into a :class:`~mjx_vcf.vlm.core.query.Query`,
+sends it through a :class:`~mjx_vcf.vlm.core.query.Backend` (Anthropic, OpenAI-compatible, possibly
 behind a disk cache or a cassette), and parses the answer against the template's schema.
 """
 
@@ -24,11 +24,10 @@ from typing import Any
 
 import numpy as np
 
-from mjx_vcf.vlm.keyframes import KeyframeConfig, KeyframeRenderer, MissingFrameError, nearest_frame
-from mjx_vcf.vlm.prompts import PromptLibrary, default_library, format_vec
-from mjx_vcf.vlm.query import Backend, Query, RawAnswer
-from mjx_vcf.vlm.redact import logger, scrub
-from mjx_vcf.vlm.schemas import (
+from mjx_vcf.vlm.core.keyframes import KeyframeConfig, KeyframeRenderer, MissingFrameError, nearest_frame
+from mjx_vcf.vlm.core.prompts import PromptLibrary, default_library, format_vec
+from mjx_vcf.vlm.core.query import Backend, Query, RawAnswer
+from mjx_vcf.vlm.core.schemas import (
     MAX_ACTION_STEPS,
     ParsePolicy,
     answer_schema,
@@ -37,8 +36,7 @@ from mjx_vcf.vlm.schemas import (
     to_localisation,
     to_proposal,
 )
-from mjx_vcf.vlm.store import CassetteMiss
-from mjx_vcf.vlm.types import (
+from mjx_vcf.vlm.core.types import (
     PROPOSAL_VARIANTS,
     CallKind,
     EpisodeRecord,
@@ -47,6 +45,8 @@ from mjx_vcf.vlm.types import (
     Proposal,
     VLMResult,
 )
+from mjx_vcf.vlm.providers.redact import logger, scrub
+from mjx_vcf.vlm.providers.store import CassetteMiss
 
 DEFAULT_MAX_TOKENS: dict[str, int] = {
     "LOCALISE": 512,
@@ -78,7 +78,7 @@ class Provider(abc.ABC):
     model: str
     """Model id, or the rule-set version for rule-based providers."""
     metrics: Any = None
-    """Optional :class:`~mjx_vcf.vlm.metrics.VLMMetrics` that every result is recorded in."""
+    """Optional :class:`~mjx_vcf.vlm.core.metrics.VLMMetrics` that every result is recorded in."""
 
     def localise(self, record: EpisodeRecord) -> VLMResult:
         return self._guarded("localise", "LOCALISE", record, lambda: self._localise(record))

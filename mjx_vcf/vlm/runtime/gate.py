@@ -16,7 +16,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from mjx_vcf.vlm.pricing import CostGuard
+from mjx_vcf.vlm.providers.pricing import CostGuard
 
 
 @dataclasses.dataclass(frozen=True)

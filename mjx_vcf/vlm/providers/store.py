@@ -4,7 +4,7 @@ Both key answers by :meth:`Query.fingerprint` (provider, model, template hash, a
 everything the model sees: prompt text, captions, image hashes, schema), so a changed prompt,
 frame or model can never be served an old answer. Neither stores credentials: entries hold the
 answer text, usage and provenance only, and every line is passed through
-:func:`~mjx_vcf.vlm.redact.scrub` before it is written.
+:func:`~mjx_vcf.vlm.providers.redact.scrub` before it is written.
 
 * :class:`CachedBackend`: answers that arrived (parseable or not) are kept as one JSON file per
   key; hits cost nothing and are labelled ``served_by="cache"``. Failed calls are not cached.
@@ -25,9 +25,9 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from mjx_vcf.vlm.query import Backend, Query, RawAnswer
-from mjx_vcf.vlm.redact import scrub
-from mjx_vcf.vlm.types import FailureKind, Usage
+from mjx_vcf.vlm.core.query import Backend, Query, RawAnswer
+from mjx_vcf.vlm.core.types import FailureKind, Usage
+from mjx_vcf.vlm.providers.redact import scrub
 
 
 def _now() -> str:

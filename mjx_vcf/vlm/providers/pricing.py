@@ -26,7 +26,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from mjx_vcf.vlm.types import FailureKind, Usage
+from mjx_vcf.vlm.core.types import FailureKind, Usage
 
 PRICE_SOURCE = (
     "Anthropic list prices, platform.claude.com/docs/en/about-claude/pricing and model overview pages "

@@ -13,14 +13,14 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from mjx_vcf.vlm.anthropic_backend import DEFAULT_MODEL, AnthropicBackend, AnthropicConfig
-from mjx_vcf.vlm.local import GeometricProvider, OracleProvider
-from mjx_vcf.vlm.metrics import VLMMetrics
-from mjx_vcf.vlm.openai_backend import OpenAICompatBackend, OpenAICompatConfig
-from mjx_vcf.vlm.pricing import CostGuard
-from mjx_vcf.vlm.provider import Provider, QueryConfig, VLMProvider
-from mjx_vcf.vlm.query import Backend
-from mjx_vcf.vlm.store import CachedBackend, CassetteBackend
+from mjx_vcf.vlm.core.metrics import VLMMetrics
+from mjx_vcf.vlm.core.query import Backend
+from mjx_vcf.vlm.providers.anthropic_backend import DEFAULT_MODEL, AnthropicBackend, AnthropicConfig
+from mjx_vcf.vlm.providers.local import GeometricProvider, OracleProvider
+from mjx_vcf.vlm.providers.openai_backend import OpenAICompatBackend, OpenAICompatConfig
+from mjx_vcf.vlm.providers.pricing import CostGuard
+from mjx_vcf.vlm.providers.provider import Provider, QueryConfig, VLMProvider
+from mjx_vcf.vlm.providers.store import CachedBackend, CassetteBackend
 
 PROVIDERS = ("anthropic", "openai-compatible", "geometric", "oracle", "replay")
 
@@ -99,7 +99,7 @@ def make_provider(
 
 def preflight(provider: Provider) -> None:
     """Check the live backend behind ``provider`` (through a cache or a recording cassette) with
-    its ``preflight()``, if it has one: raises :class:`~mjx_vcf.vlm.types.VLMSetupError` for a
+    its ``preflight()``, if it has one: raises :class:`~mjx_vcf.vlm.core.types.VLMSetupError` for a
     rejected key or an unknown model. Rule-based and replay providers make no call."""
     backend = getattr(provider, "backend", None)
     while backend is not None:

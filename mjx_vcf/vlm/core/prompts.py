@@ -25,12 +25,12 @@ from typing import Any
 
 import numpy as np
 
-from mjx_vcf.vlm.types import canonical_task
+from mjx_vcf.vlm.core.types import canonical_task
 
 PROMPTS_DIR_ENV = "MJX_VCF_PROMPTS_DIR"
 """Environment variable that overrides the template directory (default: ``<repo>/prompts``)."""
 
-DEFAULT_PROMPTS_DIR = Path(__file__).resolve().parents[2] / "prompts"
+DEFAULT_PROMPTS_DIR = Path(__file__).resolve().parents[3] / "prompts"
 
 TEMPLATE_FILES: dict[str, str] = {
     "LOCALISE": "localise.txt",

@@ -15,7 +15,7 @@ import json
 from collections.abc import Mapping
 from typing import Any, Protocol, runtime_checkable
 
-from mjx_vcf.vlm.types import FailureKind, Usage
+from mjx_vcf.vlm.core.types import FailureKind, Usage
 
 
 def _sha(*parts: str) -> str:

@@ -15,7 +15,7 @@ import threading
 
 import numpy as np
 
-from mjx_vcf.vlm.types import ANSWER_FAILURES, ParseStatus, VLMResult
+from mjx_vcf.vlm.core.types import ANSWER_FAILURES, ParseStatus, VLMResult
 
 
 class VLMMetrics:

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from mjx_vcf.vlm.types import EpisodeRecord, canonical_task
+from mjx_vcf.vlm.core.types import EpisodeRecord, canonical_task
 
 MIN_SIZE = 224
 """Smallest keyframe edge accepted: below this VLM vision encoders lose the 5 cm detail."""

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from mjx_vcf.vlm.types import (
+from mjx_vcf.vlm.core.types import (
     ACTION_DIM,
     FailureKind,
     Judgement,

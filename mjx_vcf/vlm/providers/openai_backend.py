@@ -23,10 +23,10 @@ from typing import Any
 
 import httpx2
 
-from mjx_vcf.vlm.pricing import CostGuard, ModelPrice, estimate_input_tokens
-from mjx_vcf.vlm.query import Query, RawAnswer
-from mjx_vcf.vlm.redact import register_secret, scrub
-from mjx_vcf.vlm.types import FailureKind, Usage
+from mjx_vcf.vlm.core.query import Query, RawAnswer
+from mjx_vcf.vlm.core.types import FailureKind, Usage
+from mjx_vcf.vlm.providers.pricing import CostGuard, ModelPrice, estimate_input_tokens
+from mjx_vcf.vlm.providers.redact import register_secret, scrub
 
 _FINISH = {"stop": "end_turn", "length": "max_tokens", "content_filter": "refusal", "tool_calls": "tool_use"}
 

@@ -1,10 +1,11 @@
 """Geometric (non-VLM) failure localisation and counterfactual proposals, in pure JAX.
 
 These are the paper's *geometric baseline* and the heuristic localiser its keyframe-agreement
-metric compares against. They are written over arrays only (no host callbacks) so that the trainer
-can ``jit``/``vmap`` them inside its training program on device; the host ``geometric`` provider
-calls the same functions. ``task`` and ``config`` are static (Python values), so each task compiles
-its own rule set::
+metric compares against. They are written over arrays only (no host callbacks) so that
+:mod:`mjx_vcf.counterfactual` can ``jit``/``vmap`` them inside the training program on device (the
+``geometric`` localizer and proposer); the host ``geometric`` provider
+(:mod:`mjx_vcf.vlm.providers.local`) calls the same functions. ``task`` and ``config`` are static
+(Python values), so each task compiles its own rule set::
 
     loc = jax.vmap(functools.partial(geometric_localise, task="FetchPush"))   # over episodes
     t_fail = loc(obs, achieved_goal, desired_goal)                             # [B] int32
@@ -48,7 +49,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from mjx_vcf.vlm.schemas import WORKSPACE_HIGH, WORKSPACE_LOW
+from mjx_vcf.vlm.core.schemas import WORKSPACE_HIGH, WORKSPACE_LOW
 
 POS_SCALE = 0.05
 """Metres of mocap displacement per unit action per step (gymnasium Fetch)."""

@@ -2,7 +2,7 @@
 
 Everything here is plain numpy / Python, never a traced JAX value: the VLM layer runs on host worker
 threads next to the jitted training program, and these objects cross the thread boundary. The JAX
-twins of the geometric rules live in :mod:`mjx_vcf.vlm.geometric`.
+twins of the geometric rules live in :mod:`mjx_vcf.geometric`.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ class FailureKind(enum.StrEnum):
     """NaN or +-Infinity anywhere (JSON extensions Python would otherwise accept)."""
     OUT_OF_RANGE = "out_of_range"
     """A score outside [0, 1] or a position outside the task's workspace box (rejected; actions are
-    clipped instead, see :class:`mjx_vcf.vlm.schemas.ParsePolicy`)."""
+    clipped instead, see :class:`mjx_vcf.vlm.core.schemas.ParsePolicy`)."""
     TRUNCATED = "truncated"
     """The model hit ``max_tokens`` before finishing (stop_reason ``max_tokens``)."""
     REFUSAL = "refusal"
@@ -192,7 +192,7 @@ class EpisodeRecord:
     """One finished (normally failed) episode, on the host: what any provider needs to answer.
 
     Built by the trainer from its rollout arrays when a failed episode passes the
-    :class:`~mjx_vcf.vlm.gate.CallGate`. Arrays are copied to numpy here so that the record is safe
+    :class:`~mjx_vcf.vlm.runtime.gate.CallGate`. Arrays are copied to numpy here so that the record is safe
     to hand to a worker thread while the device keeps training. Keyframe images come from
     ``frames`` when present, else are rendered from ``states``; providers that fork the simulator
     (the oracle) need ``states`` at the failure step.

@@ -14,7 +14,7 @@ Retries: the SDK retries 408/409/429/5xx (529 overload included) and connection 
 with exponential backoff (0.5 s doubling to 8 s, jittered, ``retry-after`` honoured), up to
 ``max_retries`` times; ``timeout_s`` bounds each attempt. What still fails becomes a typed failure.
 
-Cost: see :mod:`mjx_vcf.vlm.pricing`; the guard is consulted before every call and settled after.
+Cost: see :mod:`mjx_vcf.vlm.providers.pricing`; the guard is consulted before every call and settled after.
 """
 
 from __future__ import annotations
@@ -27,7 +27,9 @@ import time
 from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
-from mjx_vcf.vlm.pricing import (
+from mjx_vcf.vlm.core.query import Query, RawAnswer
+from mjx_vcf.vlm.core.types import FailureKind, Usage, fatal_error
+from mjx_vcf.vlm.providers.pricing import (
     ANTHROPIC_PRICES,
     CostGuard,
     ModelPrice,
@@ -35,9 +37,7 @@ from mjx_vcf.vlm.pricing import (
     estimate_input_tokens,
     lookup_price,
 )
-from mjx_vcf.vlm.query import Query, RawAnswer
-from mjx_vcf.vlm.redact import register_secret, scrub
-from mjx_vcf.vlm.types import FailureKind, Usage, fatal_error
+from mjx_vcf.vlm.providers.redact import register_secret, scrub
 
 DEFAULT_MODEL = "claude-opus-4-7"
 """The paper's VLM (Claude Opus 4.7); the SDK's ``ModelParam`` lists it."""
@@ -81,7 +81,7 @@ class AnthropicConfig:
     run_budget_usd: float | None = 5.0
     """Total spend after which calls are refused; None disables."""
     prices: Mapping[str, ModelPrice] | None = None
-    """Price-table entries overriding :data:`~mjx_vcf.vlm.pricing.ANTHROPIC_PRICES`."""
+    """Price-table entries overriding :data:`~mjx_vcf.vlm.providers.pricing.ANTHROPIC_PRICES`."""
     effort: str | None = None
     """``output_config.effort`` (low/medium/high/xhigh/max); None: the model default."""
     thinking: Mapping[str, Any] | None = None
@@ -202,7 +202,7 @@ class AnthropicBackend:
 
     # -- preflight -------------------------------------------------------------------------------
     def preflight(self) -> None:
-        """Raise :class:`~mjx_vcf.vlm.types.VLMSetupError` if the API refuses the key (401/403)
+        """Raise :class:`~mjx_vcf.vlm.core.types.VLMSetupError` if the API refuses the key (401/403)
         or does not know the model (404 ``not_found_error``).
 
         One free ``GET /v1/models/{model}``, without retries: a run with a rejected key would

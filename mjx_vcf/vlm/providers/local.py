@@ -1,6 +1,6 @@
 """Rule-based and privileged stand-ins behind the same provider interface.
 
-* :class:`GeometricProvider` ("geometric"): the hand-designed rules of :mod:`mjx_vcf.vlm.geometric`
+* :class:`GeometricProvider` ("geometric"): the hand-designed rules of :mod:`mjx_vcf.geometric`
   run on the host CPU (the paper's geometric counterfactual baseline, and the heuristic localiser
   of the keyframe-agreement metric).
 * :class:`OracleProvider` ("oracle"): forks the env at the failure step and runs the scripted
@@ -20,16 +20,15 @@ from typing import Any
 import jax
 import numpy as np
 
-from mjx_vcf.vlm.geometric import (
+from mjx_vcf.geometric import (
     DEFAULT_CONFIG,
     GeometricConfig,
     geometric_actions,
     geometric_goal,
     geometric_localise,
 )
-from mjx_vcf.vlm.keyframes import KeyframeConfig, even_steps, nearest_frame
-from mjx_vcf.vlm.provider import Provider
-from mjx_vcf.vlm.types import (
+from mjx_vcf.vlm.core.keyframes import KeyframeConfig, even_steps, nearest_frame
+from mjx_vcf.vlm.core.types import (
     CallKind,
     EpisodeRecord,
     FailureKind,
@@ -38,6 +37,7 @@ from mjx_vcf.vlm.types import (
     VLMResult,
     canonical_task,
 )
+from mjx_vcf.vlm.providers.provider import Provider
 
 GEOMETRIC_VERSION = "rules-v1"
 
