@@ -4,13 +4,14 @@
     --model claude-opus-4-7 --episodes 6 --judge-provider anthropic --judge-model claude-opus-4-7``
 
 (or ``python -m mjx_vcf.experiments.vlm_probe ...``, the same arguments). An experiment built on
-the VLM layer (:mod:`mjx_vcf.vlm`), not part of it: nothing in training imports it. It generates failed episodes with the C-MuJoCo
-backend (a random policy, the scripted controller with action noise, or any callable policy,
-e.g. a checkpoint's), localises each, asks for a ``variant`` proposal, optionally has a judge score
-it, verifies action proposals in a fork of the env (the verified-CF acceptance test), and prints
-the Table-1 row: parse rate, plausibility and goal-progress (mean +- SE, from the judge),
-teleport-collapse rate. The keyframes sent are saved as PNGs next to ``results.jsonl`` and
-``summary.json``.
+the VLM layer (:mod:`mjx_vcf.vlm`), not part of it: nothing in training imports it.
+
+It generates failed episodes with the C-MuJoCo backend (a random policy, the scripted controller
+with action noise, or any callable policy, e.g. a checkpoint's), localises each, asks for a
+``variant`` proposal, optionally has a judge score it, verifies action proposals in a fork of the
+env (the verified-CF acceptance test), and prints the Table-1 row: parse rate, plausibility and
+goal-progress (mean +- SE, from the judge), teleport-collapse rate. The keyframes sent are saved
+as PNGs next to ``results.jsonl`` and ``summary.json``.
 """
 
 from __future__ import annotations
