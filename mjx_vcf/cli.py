@@ -126,6 +126,21 @@ def _claim_run_dir(run_dir: str, overwrite: bool) -> None:
     shutil.rmtree(os.path.join(run_dir, checkpoint.CHECKPOINT_DIR), ignore_errors=True)
 
 
+def _say_platform(trainer: Any) -> None:
+    """One stdout line before a run compiles: the JAX platform and physics backend it got. A GPU host
+    whose pip installed CPU-only JAX would otherwise train on its CPU without a word."""
+    import jax  # only once a run is built: the CLI's error paths stay JAX-free
+
+    platform, devices = jax.default_backend(), jax.devices()
+    line = (
+        f"[train] JAX platform {platform} ({len(devices)} x {devices[0].device_kind}), "
+        f"physics backend {trainer.program.env.config.backend}"
+    )
+    if platform == "cpu" and os.path.exists("/proc/driver/nvidia/version"):
+        line += '; this host has an NVIDIA driver but JAX is CPU-only: pip install -e ".[cuda]"'
+    print(line, flush=True)
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from mjx_vcf.train import Trainer
 
@@ -140,13 +155,16 @@ def cmd_train(args: argparse.Namespace) -> int:
         if config.total_steps != stored.total_steps:  # the extended horizon is the run's from now on
             write_text_atomic(path, dataclasses.replace(stored, total_steps=config.total_steps).to_json())
         trainer = Trainer(config, run_dir)
+        _say_platform(trainer)
         args.run_dir = run_dir  # for main's Ctrl-C line
         summary = trainer.run(resume=True)
     else:
         config = _train_config(args)
         _claim_run_dir(config.out_dir, args.overwrite)
         args.run_dir = config.out_dir
-        summary = Trainer(config, config.out_dir).run(resume=False)
+        trainer = Trainer(config, config.out_dir)
+        _say_platform(trainer)
+        summary = trainer.run(resume=False)
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -178,7 +196,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         flush=True,
     )
     args.run_dir = config.out_dir
-    summary = Trainer(config, config.out_dir).run(resume=False)
+    trainer = Trainer(config, config.out_dir)
+    _say_platform(trainer)
+    summary = trainer.run(resume=False)
     print(json.dumps(summary, indent=2))
     return 0
 
