@@ -2,7 +2,7 @@
 # Prepare what a bare GPU host needs beside its image (jax, flax, optax, chex,
 # orbax are there; mujoco, mujoco-mjx, trimesh, flashbax (replay_bench.py's comparison) and the
 # Fetch assets are not). Run here, in the repo root; the folders are git-ignored
-# (.git/info/exclude) and travel with `carry`.
+# (.git/info/exclude); copy them to the GPU host with the checkout.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 grep -qx '/.whl/' .git/info/exclude || echo '/.whl/' >> .git/info/exclude
@@ -10,8 +10,8 @@ grep -qx '/.devpkgs/' .git/info/exclude || echo '/.devpkgs/' >> .git/info/exclud
 grep -qx '/.devcache/' .git/info/exclude || echo '/.devcache/' >> .git/info/exclude
 grep -qx '/.devruns/' .git/info/exclude || echo '/.devruns/' >> .git/info/exclude
 mkdir -p .devcache
-# The GPU grid's finished cells so far (results/gpu_session, committed): carried as .devruns, the
-# grid on the device skips them instead of training them again (same spec, same config hashes).
+# The GPU grid's finished cells so far (results/gpu_session, committed): copied as .devruns, the
+# grid on the GPU host skips them instead of training them again (same spec, same config hashes).
 rm -rf .devruns && mkdir -p .devruns
 [ -d results/gpu_session ] && cp -r results/gpu_session .devruns/
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \

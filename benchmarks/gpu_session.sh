@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
-# One `device` call = a queue of jobs under one time budget, so a call that finishes its main job
+# One run on a GPU host = a queue of jobs under one time budget, so a run that finishes its main job
 # early spends the rest on the next owed measurement instead of idling.
-#   here:   bash benchmarks/device_prep.sh
-#   device: carry [".whl", ".devpkgs", ".devruns"], command `BUDGET=570 bash benchmarks/gpu_session.sh push,verifier,replay`
+#   with PyPI: bash benchmarks/device_prep.sh
+#   GPU host:  with .whl, .devpkgs, .devruns copied beside the checkout and OUT set,
+#              `BUDGET=570 bash benchmarks/gpu_session.sh push,verifier,replay`
 # (GRID_ONLY=env=FetchPush,env=FetchSlide limits the `grid` part to those cells; GRID_JOBS its workers;
-# GRID_MIN / GRID_MAX its seconds. On a still-warm machine a repeated `grid` resumes from /tmp/runs' checkpoints.)
+# GRID_MIN / GRID_MAX its seconds. On the same host a repeated `grid` resumes from /tmp/runs' checkpoints.)
 # A job starts only if at least its minimum time is left, and is cut at the time left. Results land
 # in $OUT (benchmark JSONs) and $OUT/runs.tar (run directories without checkpoints).
 set -u
@@ -94,10 +95,10 @@ for part in ${1//,/ }; do
 done
 nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT/gpu.txt" 2>/dev/null
 (cd /tmp/runs && tar -cf "$OUT/runs.tar" --exclude=checkpoints --exclude=tb . 2>/dev/null)
-# The compiled programs, for the next call on a fresh machine of the same GPU kind: move the tar
-# here to .devcache/jax_cache.tar and carry ".devcache" (device_env.sh unpacks it). Cache keys
+# The compiled programs, for the next run on a fresh host of the same GPU kind: move the tar to
+# .devcache/jax_cache.tar and copy .devcache to the host (device_env.sh unpacks it). Cache keys
 # include the program, jax version and GPU kind, so it only helps unchanged code on that kind.
-# Kept under 36 MB so it travels beside the wheels in the 64 MiB carry.
+# Kept under 36 MB so it fits beside the wheels where a copy to the host is capped at 64 MiB.
 if [ -d /tmp/jax_cache ] && [ "$(du -sm /tmp/jax_cache | cut -f1)" -le 36 ]; then
   tar -cf "$OUT/jax_cache_$(tr ' ' '_' < "$OUT/gpu.txt" | tr -cd '[:alnum:]_').tar" -C /tmp/jax_cache .
 fi

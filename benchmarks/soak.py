@@ -21,7 +21,7 @@ Phases (``--phases``, default all):
 
 Writes ``soak.json`` (and every run directory) under ``--out``; exits 1 if any check failed.
 
-GPU (after ``bash benchmarks/device_prep.sh`` here; carry ``.whl`` and ``.devpkgs``)::
+GPU (after ``bash benchmarks/device_prep.sh``, with ``.whl`` and ``.devpkgs`` copied to the host)::
 
     source benchmarks/device_env.sh && python benchmarks/soak.py --platform gpu --out $OUT/soak \\
         --env FetchPush --num-envs 64 --steps 64000 --checkpoint-every 8000 --kills 8

@@ -3,7 +3,7 @@
 # (`--pack --jobs 3`: one packed program per env holds its 8 methods, so each env's physics is
 # compiled once and stepped as one batch of 8 x 3 x 64 envs; 24 single-cell workers instead spent
 # a whole call compiling: benchmarks/results/h100_2026-12-14/grid_jobs24_attempt.md). On an H100
-# the three packs need ~11 min after start-up, i.e. two calls on a warm machine, the second
+# the three packs need ~11 min after start-up, i.e. two 10-minute runs on one host, the second
 # resuming from the first's checkpoints (benchmarks/results/h100_2026-12-14/grid_pack_calls.md).
 #   mjx-vcf grid experiments/gpu_session.yaml --out results/gpu_session --pack --jobs 3
 # 25.6k steps is ~5% of the paper's 500k: expect near-zero success on Push / PickAndPlace / Slide.

@@ -200,5 +200,5 @@ def test_console_entry_point_fails_fast_without_compiling(case, tmp_path):
     assert len(lines) == 1 and lines[0].startswith("mjx-vcf: error: ") and message in lines[0], proc.stderr
     assert "Traceback" not in proc.stderr
     # Interpreter start + importing JAX is all it costs (a compile of the tiny run alone takes
-    # longer than this on the 2-core sandbox).
+    # longer than this on a 2-core CPU).
     assert elapsed < 20.0, f"{case}: {elapsed:.1f}s"
