@@ -44,6 +44,8 @@ WORKPLACE_PATTERNS: tuple[tuple[str, str], ...] = (
     (r"\bfiles_at\b", "the GPU-host tool's output folder"),
     (r"\b(still-)?warm machine\b", "a machine the GPU-host tool keeps warm"),
     (r"\bdevice time\b", "the GPU-host tool's time account"),
+    # Paths outside the repository (the development machine's shared folder).
+    (r"(\.\./|/work/)shared\b", "a path outside the repository"),
 )
 
 MACHINE_OUTPUT_DIRS = ("benchmarks/results/", "results/")
@@ -117,6 +119,7 @@ def test_every_pattern_catches_what_it_is_for() -> None:
         "tar -xf <files_at>/out.tar",
         "on the still-warm machine",
         "Device time: 1,747 s",
+        "see ../shared/paper.md",
     ]
     compiled = [re.compile(p, re.IGNORECASE) for p, _ in WORKPLACE_PATTERNS]
     for example in examples:
