@@ -38,7 +38,8 @@ import numpy as np
 
 from benchmarks.common import block, machine, write_result
 from mjx_vcf.replay import buffer, her, sampling, sum_tree
-from mjx_vcf.replay.sampling import SamplerConfig
+from mjx_vcf.replay.her_config import HERConfig
+from mjx_vcf.replay.sampler_config import SamplerConfig
 
 OBS, GOAL, ACTION = 25, 3, 4
 SAMPLERS = {
@@ -295,7 +296,7 @@ def train_case(
 ) -> tuple[Callable, Any]:
     """(step, carry) of one HER-relabelled SAC update drawing its batch with ``config``."""
     update, params, _ = learner
-    her_config = her.HERConfig()
+    her_config = HERConfig()
 
     def reward(achieved, goal):
         return -(jnp.linalg.norm(achieved - goal, axis=-1) > 0.05).astype(jnp.float32)

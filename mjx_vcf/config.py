@@ -2,7 +2,14 @@
 
 ``TrainConfig.for_method("her", env="FetchPush")`` builds a run's config from a named method
 preset; CLI flags (``--set sac.gamma=0.95``) override any field; ``validate()`` runs before any
-compilation and raises :class:`ConfigError` with one clear line per problem.
+compilation and raises :class:`ConfigError` with one clear line naming every problem.
+
+Every config reports its problems the same way: ``problems()`` returns one string per problem, and
+``TrainConfig.problems()`` gathers its own, those of every nested config and the checks across
+them (the episode horizon comes from the task registry, :data:`envs.tasks.TASKS`). The sub-configs
+that refuse to be built invalid (sampler, HER, counterfactual, verifier, VLM) raise the same
+strings from ``__post_init__``. This module and the sub-config modules it imports import no JAX,
+so the CLI can parse, check and reject a config without it.
 """
 
 from __future__ import annotations
@@ -15,10 +22,12 @@ import typing
 from collections.abc import Callable
 from typing import Any
 
-from mjx_vcf.counterfactual import LOCALIZERS, CFConfig
-from mjx_vcf.errors import ConfigError
-from mjx_vcf.replay.her import HER_STRATEGIES, HERConfig
-from mjx_vcf.replay.sampling import SamplerConfig, sampler_for_method
+from envs.tasks import TASKS
+from mjx_vcf.cf_config import LOCALIZERS, CFConfig
+from mjx_vcf.errors import ConfigError, raise_problems
+from mjx_vcf.replay.her_config import HERConfig
+from mjx_vcf.replay.sampler_config import SamplerConfig, sampler_for_method
+from mjx_vcf.vlm.settings import VLMSettings
 
 INT32_MAX = 2**31 - 1
 """Step counters, indices and step-count constants live in int32 on the device: a larger integer
@@ -49,6 +58,17 @@ def numeric_problems(obj: Any, prefix: str = "") -> list[str]:
     return out
 
 
+def nested_problems(obj: Any) -> list[str]:
+    """``problems()`` of every config nested in the config dataclass ``obj`` (depth first, in
+    field order)."""
+    out = []
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            out += value.problems() + nested_problems(value)
+    return out
+
+
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
     hidden: tuple[int, ...] = (256, 256)
@@ -74,50 +94,24 @@ class SACConfig:
     td_reduce: str = "mean"
     """How the twin critics' |TD errors| become one priority: 'mean' or 'max'."""
 
-
-@dataclasses.dataclass(frozen=True)
-class VLMSettings:
-    provider: str | None = None
-    """'anthropic', 'openai-compatible', 'replay' (recorded answers), 'geometric' or 'oracle'
-    (offline stand-ins, labelled as such in every log); None: no VLM configured."""
-    model: str | None = None
-    """Model id (provider default when None)."""
-    base_url: str | None = None
-    """Endpoint of an openai-compatible server (e.g. http://127.0.0.1:8000/v1)."""
-    cassette_dir: str | None = None
-    """Recorded answers for provider 'replay'."""
-    record_dir: str | None = None
-    """Record real answers here (cassettes, API keys scrubbed)."""
-    cache_dir: str | None = None
-    """Disk cache in front of the provider (hits are free)."""
-    per_call_cap_usd: float = 0.05
-    """Refuse any call whose estimated cost exceeds this (the paper's cap)."""
-    budget_usd: float = 10.0
-    """Run budget: once spent, no further calls (training continues on HER)."""
-    concurrency: int = 4
-    """Host worker threads making calls."""
-    min_success: float = 0.05
-    """Cold start: calls only once the rolling training success reaches this."""
-    keyframes: int = 5
-    """Frames per failed episode sent to the VLM."""
-    max_pending: int = 16
-    """Failed episodes waiting for answers at most (older ones are dropped, counted)."""
-    max_per_round: int = 2
-    """Failed episodes per seed and round the training program hands to the host."""
-    timeout_s: float = 60.0
-    """Per-attempt request timeout of a live provider."""
-    max_retries: int = 4
-    """Retries of a live provider on 408/409/429/5xx/529, connection errors and timeouts (with backoff)."""
-
-    def __post_init__(self) -> None:
-        if self.per_call_cap_usd <= 0 or self.budget_usd < 0:
-            raise ValueError("vlm.per_call_cap_usd must be > 0 and vlm.budget_usd >= 0")
-        if self.timeout_s <= 0 or self.max_retries < 0:
-            raise ValueError("vlm.timeout_s must be > 0 and vlm.max_retries >= 0")
-        if self.concurrency < 1 or self.keyframes < 1 or self.max_pending < 1 or self.max_per_round < 1:
-            raise ValueError("vlm.concurrency, vlm.keyframes and vlm.max_pending must be >= 1")
-        if not 0.0 <= self.min_success <= 1.0:
-            raise ValueError(f"vlm.min_success must be in [0, 1], got {self.min_success}")
+    def problems(self) -> list[str]:
+        """Every invalid field (a SACConfig is built unchecked; ``TrainConfig.validate`` reports
+        these, together with the batch size against the replay capacity)."""
+        out = []
+        if self.batch_size <= 0:
+            out.append(f"sac.batch_size must be > 0, got {self.batch_size}")
+        if not 0.0 < self.gamma < 1.0:
+            out.append(f"sac.gamma must be in (0, 1), got {self.gamma}")
+        if not 0.0 < self.tau <= 1.0:
+            out.append(f"sac.tau must be in (0, 1], got {self.tau}")
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha"):
+            if getattr(self, name) <= 0:
+                out.append(f"sac.{name} must be > 0, got {getattr(self, name)}")
+        if any(w <= 0 for w in self.hidden) or not self.hidden:
+            out.append(f"sac.hidden must be positive widths, got {self.hidden}")
+        if self.td_reduce not in ("mean", "max"):
+            out.append(f"sac.td_reduce must be 'mean' or 'max', got {self.td_reduce!r}")
+        return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -201,10 +195,14 @@ class TrainConfig:
         return apply_overrides(base, overrides) if overrides else base
 
     def validate(self) -> TrainConfig:
-        """Raise ConfigError naming every invalid value (one '; '-separated line); returns self
-        for chaining."""
-        from envs.tasks import TASKS
+        """Raise ConfigError naming every problem (:meth:`problems`, one '; '-separated line);
+        returns self for chaining."""
+        raise_problems(self.problems())
+        return self
 
+    def problems(self) -> list[str]:
+        """Every invalid value of the run: numbers no field can mean, each field's own checks,
+        every nested config's ``problems()`` and the checks across fields."""
         problems = numeric_problems(self)
         if self.env not in TASKS:
             problems.append(f"env {self.env!r} unknown; valid: {', '.join(TASKS)}")
@@ -254,31 +252,18 @@ class TrainConfig:
             problems.append(
                 f"devices must be None (one device), 0 (all) or a device count, got {self.devices}"
             )
-        horizon = 50
-        if self.replay_capacity < horizon * self.num_envs:
+        # The episode horizon is the task's: with an unknown env (reported above) there is none.
+        horizon = self.horizon if self.env in TASKS else None
+        if horizon is not None and self.replay_capacity < horizon * self.num_envs:
             problems.append(
                 f"replay_capacity {self.replay_capacity} cannot hold one round of {self.num_envs} episodes ({horizon * self.num_envs} transitions)"
             )
-        if self.sac.batch_size <= 0:
-            problems.append(f"sac.batch_size must be > 0, got {self.sac.batch_size}")
-        elif self.sac.batch_size > self.replay_capacity:
+        problems += nested_problems(self)
+        if self.sac.batch_size > 0 and self.sac.batch_size > self.replay_capacity:
             problems.append(
                 f"sac.batch_size {self.sac.batch_size} exceeds replay_capacity {self.replay_capacity}"
             )
-        if not 0.0 < self.sac.gamma < 1.0:
-            problems.append(f"sac.gamma must be in (0, 1), got {self.sac.gamma}")
-        if not 0.0 < self.sac.tau <= 1.0:
-            problems.append(f"sac.tau must be in (0, 1], got {self.sac.tau}")
-        for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha"):
-            if getattr(self.sac, name) <= 0:
-                problems.append(f"sac.{name} must be > 0, got {getattr(self.sac, name)}")
-        if any(w <= 0 for w in self.sac.hidden) or not self.sac.hidden:
-            problems.append(f"sac.hidden must be positive widths, got {self.sac.hidden}")
-        if self.sac.td_reduce not in ("mean", "max"):
-            problems.append(f"sac.td_reduce must be 'mean' or 'max', got {self.sac.td_reduce!r}")
-        if self.her.strategy not in HER_STRATEGIES:
-            problems.append(f"her.strategy {self.her.strategy!r} unknown; valid: {', '.join(HER_STRATEGIES)}")
-        elif self.her.strategy != "none" and self.her.k < 1:
+        if self.her.strategy != "none" and self.her.k < 1:
             problems.append(
                 f"her.k must be >= 1 with her.strategy {self.her.strategy!r} (k=0 relabels nothing; "
                 f"use her.strategy=none for no relabelling), got {self.her.k}"
@@ -297,21 +282,24 @@ class TrainConfig:
                 f"method {self.method!r} needs a VLM provider: --set vlm.provider=anthropic (with "
                 "ANTHROPIC_API_KEY), openai-compatible (with vlm.base_url), or replay (with vlm.cassette_dir)"
             )
-        if self.vlm.provider is not None:
-            problems.extend(_vlm_problems(self.vlm, needs_vlm))
-        if self.sampler.kind == "semantic" and 2 * self.sampler.window + 1 > horizon:
+        problems += self.vlm.provider_problems(needs_vlm)
+        if horizon is not None and self.sampler.kind == "semantic" and 2 * self.sampler.window + 1 > horizon:
             problems.append(
                 f"sampler.window (W) {self.sampler.window} too wide: the 2W+1 boosted steps exceed the horizon {horizon}"
             )
-        if self.cf.enabled and self.cf.verifier.horizon != horizon:
+        if horizon is not None and self.cf.enabled and self.cf.verifier.horizon != horizon:
             problems.append(
                 f"cf.verifier.horizon must equal the episode horizon {horizon} (rollouts become replay episodes)"
             )
         if self.cf.enabled and self.cf.forks_per_round > self.num_envs:
             problems.append(f"cf.forks_per_round {self.cf.forks_per_round} exceeds num_envs {self.num_envs}")
-        if problems:
-            raise ConfigError("; ".join(problems))
-        return self
+        return problems
+
+    @property
+    def horizon(self) -> int:
+        """Env steps per episode: the task registry's ``max_episode_steps`` of ``env`` (a
+        KeyError for an unknown env, which :meth:`problems` reports)."""
+        return TASKS[self.env].max_episode_steps
 
     @property
     def needs_vlm(self) -> bool:
@@ -331,27 +319,6 @@ class TrainConfig:
         if not isinstance(data, dict):  # e.g. a config.json holding a list
             raise ConfigError(f"a run config must be a JSON object of fields, got {type(data).__name__}")
         return _from_dict(cls, data)
-
-
-def _vlm_problems(v: VLMSettings, needed: bool) -> list[str]:
-    """What makes ``v`` unusable: an unknown provider (the factory's list), and, when the method
-    will call it, a missing API key or cassette. Imports the factory only when a provider is set."""
-    import os
-
-    from mjx_vcf.vlm.factory import PROVIDERS
-
-    if v.provider not in PROVIDERS:
-        return [f"vlm.provider {v.provider!r} unknown; valid: {', '.join(PROVIDERS)}"]
-    if not needed:
-        return []
-    if v.provider == "anthropic" and not os.environ.get("ANTHROPIC_API_KEY", "").strip():
-        return [
-            "vlm.provider 'anthropic' needs an API key: $ANTHROPIC_API_KEY is not set (or use "
-            "vlm.provider=openai-compatible, replay or geometric)"
-        ]
-    if v.provider == "replay" and (v.cassette_dir is None or v.model is None):
-        return ["vlm.provider 'replay' needs vlm.cassette_dir and the recorded vlm.model"]
-    return []
 
 
 # ------------------------------------------------------------------------------------------------

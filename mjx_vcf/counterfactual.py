@@ -1,7 +1,7 @@
 """Credit assignment on finished episodes, on device: failure localisation and the counterfactual
 channels that turn failed episodes into extra replay episodes.
 
-Channels (``CFConfig.channel``):
+Channels (``CFConfig.channel``; the config lives in the JAX-free :mod:`mjx_vcf.cf_config`):
 
 * ``verified``: action proposals -> :func:`verifier.verify` on forks -> only accepted rollouts
   enter replay (verified-CF, oracle-CF, geometric-CF differ only in the proposer).
@@ -27,61 +27,9 @@ import jax.numpy as jnp
 from flax import struct
 
 from mjx_vcf import verifier
+from mjx_vcf.cf_config import CFConfig, VerifierConfig
 from mjx_vcf.replay import buffer
 from mjx_vcf.vlm import geometric
-
-CHANNELS = ("none", "verified", "action-unverified", "goal")
-PROPOSERS = ("oracle", "geometric", "vlm")
-LOCALIZERS = ("none", "geometric", "vlm")
-
-
-@dataclasses.dataclass(frozen=True)
-class CFConfig:
-    channel: str = "none"
-    """'none', 'verified', 'action-unverified' or 'goal' (see the module docstring)."""
-    proposer: str = "oracle"
-    """Who proposes: 'oracle' (scripted controller from the fork), 'geometric' (hand-designed
-    rules) or 'vlm' (a VLM provider on host threads; needs a configured provider)."""
-    forks_per_round: int = 4
-    """Failed episodes per seed and round that get proposals (the others fall back to HER)."""
-    candidates: int = 4
-    """Best-of-P: candidates verified per fork (the proposal plus P-1 perturbations)."""
-    perturbation: float = 0.15
-    """Std of the Gaussian action noise that makes the extra candidates."""
-    fork_at: str = "t_fail"
-    """Fork at the localised failure step ('t_fail') or at the episode start ('start')."""
-    min_success: float = 0.0
-    """Cold start: proposals only once the seed's training success rate reaches this (the paper
-    advises 0.05-0.10 for VLM calls; on-device proposers cost no API money, default 0)."""
-    goal_reach: float = 0.15
-    """'goal' channel with the geometric proposer: how far (m) the corrective goal moves the
-    fork-step achieved goal towards the desired goal."""
-    verifier: verifier.VerifierConfig = verifier.VerifierConfig()
-    """Rollout horizon, acceptance rule, padding and the teleport gate."""
-
-    def __post_init__(self) -> None:
-        if self.channel not in CHANNELS:
-            raise ValueError(f"unknown counterfactual channel {self.channel!r}; valid: {', '.join(CHANNELS)}")
-        if self.proposer not in PROPOSERS:
-            raise ValueError(f"unknown proposer {self.proposer!r}; valid: {', '.join(PROPOSERS)}")
-        if self.fork_at not in ("t_fail", "start"):
-            raise ValueError(f"fork_at must be 't_fail' or 'start', got {self.fork_at!r}")
-        if self.forks_per_round < 1 or self.candidates < 1:
-            raise ValueError("forks_per_round and candidates must be >= 1")
-        if self.perturbation < 0:
-            raise ValueError(f"perturbation must be >= 0, got {self.perturbation}")
-        if not 0.0 <= self.min_success <= 1.0:
-            raise ValueError(f"min_success must be in [0, 1], got {self.min_success}")
-        if self.channel == "goal" and self.proposer == "oracle":
-            raise ValueError("the 'goal' channel needs a goal proposer: 'geometric' or 'vlm'")
-
-    @property
-    def enabled(self) -> bool:
-        return self.channel != "none"
-
-    @property
-    def on_device(self) -> bool:
-        return self.enabled and self.proposer != "vlm"
 
 
 @struct.dataclass
@@ -169,7 +117,7 @@ def propose(env: Any, rng: jax.Array, forks: verifier.Forks, config: CFConfig) -
 
 
 def verify_candidates(
-    env: Any, candidates: Candidates, config: verifier.VerifierConfig, closed_loop: bool
+    env: Any, candidates: Candidates, config: VerifierConfig, closed_loop: bool
 ) -> verifier.VerifyResult:
     """Roll one seed's candidates out; ``closed_loop`` (static): whether any fork may run the
     scripted controller (False keeps it out of the program)."""

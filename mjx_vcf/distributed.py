@@ -42,6 +42,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from mjx_vcf import verifier
+from mjx_vcf.cf_config import VerifierConfig
 from mjx_vcf.errors import ConfigError
 
 SEED_AXIS = "seeds"
@@ -246,7 +247,7 @@ def _pad_rows(tree: Any, n: int) -> Any:
 
 
 def _verify_candidates(
-    env: Any, forks: verifier.Forks, proposals: jax.Array, config: verifier.VerifierConfig, mesh: Mesh
+    env: Any, forks: verifier.Forks, proposals: jax.Array, config: VerifierConfig, mesh: Mesh
 ) -> verifier.VerifyResult:
     """:func:`verifier.verify` with the E x P rollouts flattened to one axis and split over ``mesh``.
 
@@ -285,7 +286,7 @@ class ShardedVerifier:
         self,
         env: Any,
         mesh: Mesh,
-        config: verifier.VerifierConfig = verifier.VerifierConfig(),
+        config: VerifierConfig = VerifierConfig(),
         split: str = "forks",
     ):
         if split not in SPLITS:

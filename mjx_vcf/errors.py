@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from collections.abc import Sequence
 from typing import NoReturn
 
 PREFIX = "mjx-vcf: error: "
@@ -19,6 +20,13 @@ class UserError(Exception):
 
 class ConfigError(ValueError):
     """A user-facing configuration problem (printed without a traceback by the CLI)."""
+
+
+def raise_problems(problems: Sequence[str]) -> None:
+    """Raise one ConfigError naming every problem ('; '-separated), if there is any: how every
+    config reports what its ``problems()`` found."""
+    if problems:
+        raise ConfigError("; ".join(problems))
 
 
 class OneLineParser(argparse.ArgumentParser):

@@ -379,7 +379,7 @@ def plan(spec: GridSpec) -> list[Cell]:
             reason = ""
             if vlm_cell:
                 if provider is not None:
-                    from mjx_vcf.vlm.factory import PROVIDERS
+                    from mjx_vcf.vlm.settings import PROVIDERS
 
                     if provider not in PROVIDERS:
                         raise ConfigError(

@@ -18,7 +18,6 @@ Two kinds of proposer feed it:
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -26,34 +25,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from mjx_vcf.cf_config import PAD_RULES, VerifierConfig
 from mjx_vcf.replay.buffer import EpisodeBatch
-
-PAD_RULES = ("hold", "zeros")
-
-
-@dataclasses.dataclass(frozen=True)
-class VerifierConfig:
-    horizon: int = 50
-    """Rollout steps per candidate (one Fetch episode); also the replay episode length."""
-    accept: str = "any"
-    """'any': accepted when the sparse reward fires at some step of the rollout; 'final': only
-    when it holds at the last step."""
-    pad_rule: str = "hold"
-    """How shorter action sequences reach ``horizon``: 'hold' appends zero displacement with the
-    last gripper command repeated (the arm stays put, a grasp stays closed); 'zeros' appends
-    all-zero actions."""
-    teleport_rho: float = 0.05
-    """Teleport gate (m): position answers closer than this to the desired goal are rejected."""
-
-    def __post_init__(self) -> None:
-        if self.horizon <= 0:
-            raise ValueError(f"verifier horizon must be > 0, got {self.horizon}")
-        if self.accept not in ("any", "final"):
-            raise ValueError(f"verifier accept must be 'any' or 'final', got {self.accept!r}")
-        if self.pad_rule not in PAD_RULES:
-            raise ValueError(f"verifier pad_rule must be one of {PAD_RULES}, got {self.pad_rule!r}")
-        if self.teleport_rho < 0:
-            raise ValueError(f"teleport_rho must be >= 0, got {self.teleport_rho}")
 
 
 @struct.dataclass

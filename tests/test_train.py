@@ -17,6 +17,7 @@ from mjx_vcf import normalizer, sac
 from mjx_vcf.config import ConfigError, SACConfig, TrainConfig
 from mjx_vcf.networks import sample_action
 from mjx_vcf.replay import buffer, her
+from mjx_vcf.replay.her_config import HERConfig
 
 T = 50
 
@@ -85,7 +86,7 @@ def test_her_future_goals_come_from_the_same_episode_future():
     def reward(ag, g):
         return -(jnp.linalg.norm(ag - g, axis=-1) > 0.05).astype(jnp.float32)
 
-    batch = her.make_batch(jax.random.key(1), state, ep, t, reward, her.HERConfig("future", 4))
+    batch = her.make_batch(jax.random.key(1), state, ep, t, reward, HERConfig("future", 4))
     ep, t = np.asarray(ep), np.asarray(t)
     relabelled = np.asarray(batch.relabelled)
     goal_step = np.asarray(batch.goal_step)
@@ -112,15 +113,15 @@ def test_her_final_and_none():
     state, _, _ = buffer.add(state, _episodes(rng, 4))
     ep, t = buffer.sample_uniform(state, jax.random.key(0), 512)
     zero = lambda ag, g: jnp.zeros(ag.shape[:-1])  # noqa: E731
-    final = her.make_batch(jax.random.key(1), state, ep, t, zero, her.HERConfig("final", 4))
+    final = her.make_batch(jax.random.key(1), state, ep, t, zero, HERConfig("final", 4))
     r = np.asarray(final.relabelled)
     np.testing.assert_array_equal(
         np.asarray(final.goal)[r], np.asarray(state.achieved_goal)[np.asarray(ep)[r], T]
     )
-    none = her.make_batch(jax.random.key(1), state, ep, t, zero, her.HERConfig("none", 4))
+    none = her.make_batch(jax.random.key(1), state, ep, t, zero, HERConfig("none", 4))
     assert not np.asarray(none.relabelled).any()
     with pytest.raises(ValueError, match="unknown HER strategy"):
-        her.HERConfig("past")
+        HERConfig("past")
 
 
 # -- normaliser and SAC pieces --------------------------------------------------------------------------

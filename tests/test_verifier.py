@@ -11,7 +11,9 @@ import pytest
 
 from envs import scripted
 from mjx_vcf import counterfactual, verifier
+from mjx_vcf.cf_config import CFConfig
 from mjx_vcf.replay import buffer, her
+from mjx_vcf.replay.her_config import HERConfig
 
 E = 4
 
@@ -86,7 +88,7 @@ def test_accepted_episodes_reproduce_env_rewards_in_the_buffer(push):
         slot = int(slots[row])
         ep = jnp.full((50,), slot)
         t = jnp.arange(50)
-        batch = her.make_batch(jax.random.key(0), replay, ep, t, env.compute_reward, her.HERConfig("none"))
+        batch = her.make_batch(jax.random.key(0), replay, ep, t, env.compute_reward, HERConfig("none"))
         np.testing.assert_array_equal(np.asarray(batch.reward), np.asarray(oracle.rewards[row]))
         np.testing.assert_allclose(np.asarray(replay.desired_goal[slot]), np.asarray(forks.goal[row]))
         assert int(replay.source[slot]) == buffer.SOURCE_COUNTERFACTUAL
@@ -150,7 +152,7 @@ def test_on_device_channels(push, make_env):
         ("action-unverified", "geometric"),
         ("goal", "geometric"),
     ):
-        cfg = counterfactual.CFConfig(channel=channel, proposer=proposer, forks_per_round=4, candidates=2)
+        cfg = CFConfig(channel=channel, proposer=proposer, forks_per_round=4, candidates=2)
         run = jax.jit(functools.partial(counterfactual.on_device_channel, env, config=cfg))
         out = run(jax.random.key(1), rnd, t_fail, active=jnp.bool_(True))
         assert int(out.proposals) == min(4, failed)
@@ -166,7 +168,7 @@ def test_on_device_channels(push, make_env):
         if proposer == "oracle":
             assert int(out.accepted) >= int(out.proposals) - 1  # the privileged oracle nearly always succeeds
     # Inactive (cold start): no proposals at all.
-    cfg = counterfactual.CFConfig(channel="verified", proposer="geometric", forks_per_round=2, candidates=1)
+    cfg = CFConfig(channel="verified", proposer="geometric", forks_per_round=2, candidates=1)
     out = jax.jit(functools.partial(counterfactual.on_device_channel, env, config=cfg))(
         jax.random.key(1), rnd, t_fail, active=jnp.bool_(False)
     )

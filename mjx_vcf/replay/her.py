@@ -2,12 +2,12 @@
 
 Priorities and IS weights belong to stored transitions; relabelling happens after a transition is
 chosen, so HER composes with any sampler. Rewards are recomputed with the env's own reward
-function on the relabelled goal.
+function on the relabelled goal. The config, :class:`~mjx_vcf.replay.her_config.HERConfig`, lives
+in a JAX-free module of its own.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 
 import jax
@@ -15,28 +15,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from mjx_vcf.replay.buffer import ReplayState
-
-HER_STRATEGIES = ("future", "final", "none")
-
-
-@dataclasses.dataclass(frozen=True)
-class HERConfig:
-    strategy: str = "future"
-    """'future' (goal = an achieved goal later in the same episode), 'final' (the episode's last
-    achieved goal) or 'none' (no relabelling)."""
-    k: int = 4
-    """Hindsight transitions per real one: a sampled transition is relabelled with probability
-    1 - 1/(1+k) (0.8 for k=4)."""
-
-    def __post_init__(self) -> None:
-        if self.strategy not in HER_STRATEGIES:
-            raise ValueError(f"unknown HER strategy {self.strategy!r}; valid: {', '.join(HER_STRATEGIES)}")
-        if self.k < 0:
-            raise ValueError(f"HER k must be >= 0, got {self.k}")
-
-    @property
-    def relabel_probability(self) -> float:
-        return 0.0 if self.strategy == "none" else 1.0 - 1.0 / (1.0 + self.k)
+from mjx_vcf.replay.her_config import HERConfig
 
 
 @struct.dataclass

@@ -36,7 +36,7 @@ Choices (the trainer and README rely on these):
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import chex
 import jax
@@ -45,10 +45,8 @@ from flax import struct
 
 from mjx_vcf.replay import sum_tree
 from mjx_vcf.replay.buffer import ReplayState
+from mjx_vcf.replay.sampler_config import SamplerConfig
 from mjx_vcf.replay.sum_tree import MIN, SUM, SumTree
-
-if TYPE_CHECKING:
-    from mjx_vcf.replay.sampling import SamplerConfig
 
 
 class _Layout(NamedTuple):

@@ -44,7 +44,7 @@ _EXPORTS: dict[str, str] = {
     "OpenAICompatConfig": "mjx_vcf.vlm.openai_backend",
     "OracleProvider": "mjx_vcf.vlm.local",
     "PRICE_SOURCE": "mjx_vcf.vlm.pricing",
-    "PROVIDERS": "mjx_vcf.vlm.factory",
+    "PROVIDERS": "mjx_vcf.vlm.settings",
     "ParsePolicy": "mjx_vcf.vlm.schemas",
     "ParseStatus": "mjx_vcf.vlm.types",
     "PipelineConfig": "mjx_vcf.vlm.worker",

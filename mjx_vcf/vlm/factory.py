@@ -20,9 +20,8 @@ from mjx_vcf.vlm.openai_backend import OpenAICompatBackend, OpenAICompatConfig
 from mjx_vcf.vlm.pricing import CostGuard
 from mjx_vcf.vlm.provider import Provider, QueryConfig, VLMProvider
 from mjx_vcf.vlm.query import Backend
+from mjx_vcf.vlm.settings import PROVIDERS
 from mjx_vcf.vlm.store import CachedBackend, CassetteBackend
-
-PROVIDERS = ("anthropic", "openai-compatible", "geometric", "oracle", "replay")
 
 
 def make_backend(

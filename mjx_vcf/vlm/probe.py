@@ -318,8 +318,9 @@ def _summarise(
 
 def main(argv: Sequence[str] | None = None) -> int:
     from mjx_vcf.vlm.anthropic_backend import MissingAPIKeyError
-    from mjx_vcf.vlm.factory import PROVIDERS, make_provider, preflight
+    from mjx_vcf.vlm.factory import make_provider, preflight
     from mjx_vcf.vlm.pricing import CostGuard
+    from mjx_vcf.vlm.settings import PROVIDERS
 
     ap = OneLineParser(prog="mjx-vcf vlm probe", description=__doc__.split("\n\n")[0])
     ap.add_argument("--env", default="FetchPush")

@@ -19,7 +19,7 @@ import numpy as np
 import scipy.stats
 
 from mjx_vcf.replay import buffer, per, sampling, sum_tree
-from mjx_vcf.replay.sampling import SamplerConfig
+from mjx_vcf.replay.sampler_config import SamplerConfig
 
 E, T = 16, 50  # 16 episodes of 50 steps: 800 leaves
 OBS, GOAL, ACT = 3, 2, 1

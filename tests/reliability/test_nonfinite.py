@@ -21,7 +21,7 @@ import pytest
 from mjx_vcf import checkpoint, faults
 from mjx_vcf.config import ConfigError
 from mjx_vcf.replay import buffer, per, sampling, sum_tree
-from mjx_vcf.replay.sampling import SamplerConfig
+from mjx_vcf.replay.sampler_config import SamplerConfig
 from tests.reliability.conftest import rel_config
 
 # -- the fault mechanism ------------------------------------------------------------------------------

@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 
 from mjx_vcf.replay import buffer, per, sampling, sum_tree
 from mjx_vcf.replay.buffer import EpisodeBatch
-from mjx_vcf.replay.sampling import SamplerConfig
+from mjx_vcf.replay.sampler_config import SamplerConfig, sampler_for_method
 from tests.strategies import float32_choices
 
 SETTINGS = settings(
@@ -367,13 +367,13 @@ def test_window_wider_than_horizon_is_rejected():
 
 
 def test_method_map():
-    assert sampling.sampler_for_method("per").kind == "per"
-    assert sampling.sampler_for_method("her+per").kind == "per"
-    assert sampling.sampler_for_method("semantic-per") == SamplerConfig("semantic", is_correction="under")
-    assert sampling.sampler_for_method("semantic-per-full").is_correction == "full"
-    assert sampling.sampler_for_method("vlm-rb", vlm_mix=0.3).vlm_mix == 0.3
+    assert sampler_for_method("per").kind == "per"
+    assert sampler_for_method("her+per").kind == "per"
+    assert sampler_for_method("semantic-per") == SamplerConfig("semantic", is_correction="under")
+    assert sampler_for_method("semantic-per-full").is_correction == "full"
+    assert sampler_for_method("vlm-rb", vlm_mix=0.3).vlm_mix == 0.3
     with pytest.raises(KeyError, match="known"):
-        sampling.sampler_for_method("rank-per")
+        sampler_for_method("rank-per")
 
 
 def test_schedules():
