@@ -24,8 +24,9 @@ import jax
 
 from benchmarks.common import write_result
 from benchmarks.train_bench import time_rounds
+from envs.tasks import TASKS
 from mjx_vcf.config import TrainConfig
-from mjx_vcf.train import HORIZON, Program
+from mjx_vcf.train import Program
 
 
 def hlo_size(config: TrainConfig | list[TrainConfig]) -> dict:
@@ -71,7 +72,7 @@ def main() -> None:
                 m, env=args.env, num_envs=n, seeds=args.seeds, backend=args.backend, tensorboard=False,
                 progress=False, **overrides,
             ),
-            warmup_steps=2 * n * HORIZON,  # rounds 0-1 warm up, the rest learn (time_rounds)
+            warmup_steps=2 * n * TASKS[args.env].max_episode_steps,  # rounds 0-1 warm up, the rest learn (time_rounds)
         ).validate()
         for m in args.methods.split(",")
     ]  # fmt: skip

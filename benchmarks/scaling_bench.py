@@ -85,7 +85,7 @@ def time_training(config: TrainConfig, devices: int, rounds: int, repeats: int) 
         "seconds": t,
         "compile_plus_first_s": first,
         "env_steps_per_s": steps / t,
-        "updates_per_s": rounds * 50 * program.updates_per_step * len(config.seeds) / t,
+        "updates_per_s": rounds * program.horizon * program.updates_per_step * len(config.seeds) / t,
     }
 
 

@@ -48,6 +48,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from envs.tasks import TASKS
 from tests.reliability.harness import (
     Launch,
     comparable,
@@ -87,7 +88,7 @@ def _rounds(config) -> tuple[int, int, int]:
     """(env steps per round, rounds per checkpoint, total rounds) as the Trainer computes them."""
     import math
 
-    per_round = config.num_envs * 50
+    per_round = config.num_envs * config.horizon
     per_eval = max(1, round(config.eval_every / per_round))
     per_ckpt = max(1, round(config.checkpoint_every / (per_eval * per_round))) * per_eval
     return per_round, per_ckpt, max(1, math.ceil(config.total_steps / per_round))
@@ -170,7 +171,7 @@ def _max_eval_diff(a: Path, b: Path) -> float:
 
 def phase_nan(args: argparse.Namespace, out: Path, rng: random.Random) -> dict[str, Any]:
     results, ok = [], True
-    per_round = args.num_envs * 50
+    per_round = args.num_envs * TASKS[args.env].max_episode_steps
     first = (args.warmup // per_round + 2) * per_round
     for fault in args.nan_faults.split(","):
         source = fault.split("_", 1)[1]

@@ -26,7 +26,7 @@ import numpy as np
 
 from benchmarks.common import write_result
 from mjx_vcf.config import TrainConfig
-from mjx_vcf.train import HORIZON, Program
+from mjx_vcf.train import Program
 
 
 def time_rounds(
@@ -71,9 +71,9 @@ def time_rounds(
         "physics_env_steps_per_s_all_seeds": per_round * n_seeds / phys,
         "env_steps_per_s_per_seed": per_round / learn,
         "env_steps_per_s_all_seeds": per_round * n_seeds / learn,
-        "updates_per_s_per_seed": HORIZON * program.updates_per_step / learn,
-        "ms_per_vector_step_physics": 1e3 * phys / HORIZON,
-        "ms_per_vector_step_learning": 1e3 * learn / HORIZON,
+        "updates_per_s_per_seed": program.horizon * program.updates_per_step / learn,
+        "ms_per_vector_step_physics": 1e3 * phys / program.horizon,
+        "ms_per_vector_step_learning": 1e3 * learn / program.horizon,
     }
 
 
@@ -102,7 +102,7 @@ def main() -> None:
             **overrides,
         )
         # Rounds 0 and 1 are warm-up (no updates), the rest learn: see time_rounds.
-        cfg = dataclasses.replace(cfg, warmup_steps=2 * n * HORIZON).validate()
+        cfg = dataclasses.replace(cfg, warmup_steps=2 * n * cfg.horizon).validate()
         t = time_rounds(cfg, args.rounds)
         row = {
             "num_envs": n,

@@ -2,16 +2,20 @@
 
 ``envs.make("FetchPush", backend="mjx")`` returns a :class:`envs.base.FetchEnv`; ``envs.names()``
 lists the registry.
+
+Importing the package imports no JAX or MuJoCo: the task registry (:mod:`envs.tasks`) is plain
+data that configs and the CLI read before anything heavy is loaded, so the env classes
+(``EnvConfig``, ``FetchEnv``, ``State``) resolve lazily (PEP 562), on first use or on ``make``.
 """
 
 from __future__ import annotations
 
+import importlib
 import os
+from typing import Any
 
 # Headless rendering: the GL backend must be chosen before mujoco is first imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
-
-from envs.base import EnvConfig, FetchEnv, State
 
 try:  # mjx_vcf/Fetch*-v4 ids; gymnasium is optional for the functional envs (GPU images lack it)
     from envs.gym_registration import register_gymnasium as register_gymnasium
@@ -20,14 +24,26 @@ except ModuleNotFoundError as e:
         raise
 from envs.tasks import TASKS
 
+_LAZY = ("EnvConfig", "FetchEnv", "State")
+"""Names of :mod:`envs.base` (which imports JAX and MuJoCo) that the package exports."""
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module("envs.base"), name)
+    globals()[name] = value
+    return value
+
 
 def names() -> list[str]:
     """Registered task names."""
     return list(TASKS)
 
 
-def make(name: str, **config) -> FetchEnv:
-    """Build a registered Fetch env; ``config`` fields are those of :class:`EnvConfig`.
+def make(name: str, **config) -> Any:
+    """Build a registered Fetch env (an :class:`envs.base.FetchEnv`); ``config`` fields are those
+    of :class:`envs.base.EnvConfig`.
 
     Accepts the gymnasium ids too (``"FetchPush-v4"``).
     """
@@ -35,7 +51,8 @@ def make(name: str, **config) -> FetchEnv:
         name = name[: -len("-v4")]
     if name not in TASKS:
         raise ValueError(f"unknown Fetch env {name!r}; valid: {', '.join(TASKS)}")
-    return FetchEnv(EnvConfig(task=name, **config))
+    base = importlib.import_module("envs.base")
+    return base.FetchEnv(base.EnvConfig(task=name, **config))
 
 
 __all__ = ["EnvConfig", "FetchEnv", "State", "make", "names"]

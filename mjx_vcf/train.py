@@ -33,8 +33,6 @@ from mjx_vcf.config import ConfigError, TrainConfig
 from mjx_vcf.replay import buffer, her, sampling
 from mjx_vcf.runlog import RunLogger, plot_learning_curve, write_json_atomic, write_text_atomic
 
-HORIZON = 50
-
 
 class TrainingDiverged(RuntimeError):
     """A non-finite value appeared; the message names where. The last checkpoint is kept."""
@@ -147,6 +145,7 @@ class Group:
         self.obs_size = env.observation_size
         self.goal_size = env.goal_size
         self.action_size = env.action_size
+        self.horizon = env.max_episode_steps  # the task registry's (envs.tasks), as the config's
         self.nets = sac.make_nets(config.sac, self.action_size)
         self.num_envs = config.num_envs
         self.updates_per_step = int(round(config.num_envs * config.utd))
@@ -161,8 +160,10 @@ class Group:
     def _init_seed(self, key: jax.Array) -> SeedState:
         c = self.config
         k_sac, k_rng = jax.random.split(key)
-        replay = buffer.init(c.replay_capacity, HORIZON, self.obs_size, self.goal_size, self.action_size)
-        replay = replay.replace(priority=sampling.init_priority(c.sampler, replay.capacity_episodes, HORIZON))
+        replay = buffer.init(c.replay_capacity, self.horizon, self.obs_size, self.goal_size, self.action_size)
+        replay = replay.replace(
+            priority=sampling.init_priority(c.sampler, replay.capacity_episodes, self.horizon)
+        )
         return SeedState(
             sac=sac.init(self.nets, k_sac, self.obs_size + self.goal_size, self.action_size, c.sac),
             obs_stats=normalizer.init(self.obs_size),
@@ -279,7 +280,7 @@ class Group:
         """Turn the round's per-step records (``[T, S, N, ...]``) into stored episodes, run every
         seed's end of round up to the verifier and reduce the round's metrics to ``[S]``; returns
         (states, metrics, verifier candidates or None) for :meth:`finish_round`."""
-        health = _first_nonfinite(bad, final_env.obs, start_env_steps, self.num_envs)
+        health = _first_nonfinite(bad, final_env.obs, start_env_steps, self.num_envs, self.horizon)
         health["td_rejected"] = jnp.sum(metrics.pop("td_rejected"), axis=0)
         overflowed = getattr(self.env.physics, "overflowed", None)  # warp: a shared buffer ran out
         if overflowed is not None:
@@ -434,15 +435,14 @@ class Program:
             threads=first.threads,
             max_worlds=max_worlds(configs, mesh),
         )
-        if self.env.max_episode_steps != HORIZON:
-            raise ConfigError(f"episode horizon {self.env.max_episode_steps} != {HORIZON}")
+        self.horizon = self.env.max_episode_steps  # the task registry's (envs.tasks), as the config's
         # The seed axis of each group: its seeds plus dummies padding it to a multiple of the mesh size.
         self.groups = tuple(Group(c, self.env, distributed.SeedLayout(tuple(c.seeds), mesh)) for c in configs)
         g0 = self.groups[0]
         self.obs_size, self.goal_size, self.action_size = g0.obs_size, g0.goal_size, g0.action_size
         self.num_envs = first.num_envs
         self.updates_per_step = g0.updates_per_step
-        self.steps_per_round = first.num_envs * HORIZON
+        self.steps_per_round = first.num_envs * self.horizon
         self.warmup_steps = first.warmup_steps
         self.faults = g0.faults
         self.host_vlm = g0.host_vlm
@@ -519,9 +519,9 @@ class Program:
         reset_keys = _concat([jax.vmap(lambda k: jax.random.split(k, n_envs))(p[1]) for p in parts])
         env_states = jax.vmap(jax.vmap(self.env.reset))(reset_keys)  # [S, N] (S: every group's seeds)
         step_keys = tuple(
-            jax.vmap(lambda k: jax.random.split(k, HORIZON))(p[2]).swapaxes(0, 1) for p in parts
+            jax.vmap(lambda k: jax.random.split(k, self.horizon))(p[2]).swapaxes(0, 1) for p in parts
         )
-        upd_keys = tuple(jax.random.split(p[3][0], HORIZON) for p in parts)  # per-seed keys inside
+        upd_keys = tuple(jax.random.split(p[3][0], self.horizon) for p in parts)  # per-seed keys inside
 
         def step(carry, inputs):
             states, env_states, env_steps, updates = carry
@@ -598,7 +598,7 @@ class Program:
             es = jax.vmap(jax.vmap(self.env.step))(es, a)
             return es, es.reward
 
-        es, rewards = jax.lax.scan(body, env_states, None, length=HORIZON)
+        es, rewards = jax.lax.scan(body, env_states, None, length=self.horizon)
         success = jnp.mean(es.info["is_success"], axis=-1)
         returns = jnp.mean(jnp.sum(rewards, axis=0), axis=-1)
         out = [
@@ -639,11 +639,13 @@ def _nonfinite(obs: dict, metrics: dict) -> dict[str, jax.Array]:
     return bad
 
 
-def _first_nonfinite(bad: dict, final_obs: dict, start: jax.Array, n_envs: int) -> dict[str, jax.Array]:
+def _first_nonfinite(
+    bad: dict, final_obs: dict, start: jax.Array, n_envs: int, horizon: int
+) -> dict[str, jax.Array]:
     """``bad [T, S]`` -> per seed the env step (counted after the vector step) at which each source
     was first non-finite in the round, -1 if never; the round's final observations count as its
     last step."""
-    ends = start + n_envs * (jnp.arange(HORIZON, dtype=jnp.int32) + 1)
+    ends = start + n_envs * (jnp.arange(horizon, dtype=jnp.int32) + 1)
     final = _rows_bad(final_obs["observation"]) | _rows_bad(final_obs["achieved_goal"])
     bad = {**bad, "observation": bad["observation"].at[-1].set(bad["observation"][-1] | final)}
     return {k: jnp.where(jnp.any(b, axis=0), ends[jnp.argmax(b, axis=0)], -1) for k, b in bad.items()}
