@@ -126,9 +126,15 @@ def _claim_run_dir(run_dir: str, overwrite: bool) -> None:
     shutil.rmtree(os.path.join(run_dir, checkpoint.CHECKPOINT_DIR), ignore_errors=True)
 
 
-def cmd_train(args: argparse.Namespace) -> int:
+def _trainer(config: TrainConfig, run_dir: str) -> Any:
+    """The run's Trainer. JAX is first imported here, after the config and the run directory have
+    passed their checks, so that a user error never waits for it."""
     from mjx_vcf.train import Trainer
 
+    return Trainer(config, run_dir)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
     if args.resume:
         run_dir = args.resume
         path, saved = _read_run_config(run_dir, "--resume")
@@ -139,14 +145,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         config = _resume_config(args, stored)
         if config.total_steps != stored.total_steps:  # the extended horizon is the run's from now on
             write_text_atomic(path, dataclasses.replace(stored, total_steps=config.total_steps).to_json())
-        trainer = Trainer(config, run_dir)
+        trainer = _trainer(config, run_dir)
         args.run_dir = run_dir  # for main's Ctrl-C line
         summary = trainer.run(resume=True)
     else:
         config = _train_config(args)
         _claim_run_dir(config.out_dir, args.overwrite)
         args.run_dir = config.out_dir
-        summary = Trainer(config, config.out_dir).run(resume=False)
+        summary = _trainer(config, config.out_dir).run(resume=False)
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -164,8 +170,6 @@ program, 20k env steps per seed (on an H200 all three seeds reached 1.00 eval su
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from mjx_vcf.train import Trainer
-
     overrides = dict(DEMO)
     if args.out:
         overrides["out_dir"] = args.out
@@ -178,7 +182,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         flush=True,
     )
     args.run_dir = config.out_dir
-    summary = Trainer(config, config.out_dir).run(resume=False)
+    summary = _trainer(config, config.out_dir).run(resume=False)
     print(json.dumps(summary, indent=2))
     return 0
 

@@ -1,0 +1,93 @@
+"""The CLI answers help and rejects a bad config without importing JAX or MuJoCo: the run config
+and its sub-configs, the task registry and the parser are JAX-free, and the trainer (with JAX) is
+imported only once a run is about to be built.
+
+Each case runs ``python -m mjx_vcf ARGS`` (``runpy``, as ``-m`` does) in a child process that then
+reports which heavy modules it imported."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tests.reliability.harness import child_env
+
+HEAVY = ("jax", "jaxlib", "mujoco", "flax")
+
+CHILD = """
+import json, runpy, sys
+sys.argv = ["mjx-vcf", *json.loads(sys.argv[1])]
+try:
+    runpy.run_module("mjx_vcf", run_name="__main__", alter_sys=True)
+    code = 0
+except SystemExit as e:
+    code = e.code
+print(json.dumps({"rc": code, "heavy": [m for m in HEAVY if m in sys.modules]}))
+"""
+
+CASES = {
+    "--help": (["--help"], 0),
+    "train --help": (["train", "--help"], 0),
+    "unknown field": (["train", "--env", "FetchPush", "--set", "bad=1"], 2),
+    "invalid values": (["train", "--env", "FetchPush", "--num-envs", "0", "--set", "sac.gamma=2"], 2),
+    "unknown provider": (["train", "--method", "verified-cf", "--set", "vlm.provider=gpt-17"], 2),
+    "grid --help": (["grid", "--help"], 0),
+    "report --help": (["report", "--help"], 0),
+}
+
+
+def _child(argv: list[str]) -> tuple[dict, str]:
+    code = f"HEAVY = {HEAVY!r}\n{CHILD}"
+    proc = subprocess.run(
+        [sys.executable, "-c", code, json.dumps(argv)],
+        env=child_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1]), proc.stderr
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_cli_answers_without_importing_jax(case):
+    argv, rc = CASES[case]
+    report, stderr = _child(argv)
+    assert report["rc"] == rc, stderr
+    assert report["heavy"] == [], f"{case} imported {report['heavy']}"
+    if rc == 2:
+        lines = stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("mjx-vcf: error: "), stderr
+
+
+def test_invalid_values_are_named_together():
+    """Every invalid value in one line (``problems()`` of the config and its sub-configs)."""
+    _, stderr = _child(CASES["invalid values"][0])
+    assert "num_envs must be > 0, got 0" in stderr and "sac.gamma must be in (0, 1), got 2.0" in stderr
+
+
+def test_config_modules_import_no_jax():
+    """The run config, every sub-config module, the replay package and the task registry."""
+    modules = (
+        "mjx_vcf.config",
+        "mjx_vcf.cf_config",
+        "mjx_vcf.replay",
+        "mjx_vcf.replay.her_config",
+        "mjx_vcf.replay.sampler_config",
+        "mjx_vcf.vlm.settings",
+        "envs",
+        "envs.tasks",
+    )
+    code = (
+        "import importlib, sys\n"
+        f"for m in {modules!r}: importlib.import_module(m)\n"
+        f"print([m for m in {HEAVY!r} if m in sys.modules])\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], env=child_env(), capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip() == "[]", proc.stdout
