@@ -35,11 +35,12 @@ from mjx_vcf.vlm.core.keyframes import KeyframeConfig, KeyframeRenderer
 from mjx_vcf.vlm.core.metrics import VLMMetrics
 from mjx_vcf.vlm.core.types import PROPOSAL_VARIANTS, EpisodeRecord, VLMResult, canonical_task, raise_if_fatal
 from mjx_vcf.vlm.providers.anthropic_backend import MissingAPIKeyError
-from mjx_vcf.vlm.providers.factory import PROVIDERS, make_provider, preflight
+from mjx_vcf.vlm.providers.factory import make_provider, preflight
 from mjx_vcf.vlm.providers.local import GeometricProvider
 from mjx_vcf.vlm.providers.pricing import CostGuard
 from mjx_vcf.vlm.providers.provider import Provider, QueryConfig
 from mjx_vcf.vlm.runtime.worker import heuristic_frame_on
+from mjx_vcf.vlm.settings import PROVIDERS
 
 PolicyFn = Callable[[dict[str, np.ndarray], np.random.Generator], np.ndarray]
 """``policy(obs_dict, rng) -> action [4]`` used to generate episodes (e.g. a loaded checkpoint)."""

@@ -21,8 +21,7 @@ from mjx_vcf.vlm.providers.openai_backend import OpenAICompatBackend, OpenAIComp
 from mjx_vcf.vlm.providers.pricing import CostGuard
 from mjx_vcf.vlm.providers.provider import Provider, QueryConfig, VLMProvider
 from mjx_vcf.vlm.providers.store import CachedBackend, CassetteBackend
-
-PROVIDERS = ("anthropic", "openai-compatible", "geometric", "oracle", "replay")
+from mjx_vcf.vlm.settings import PROVIDERS
 
 
 def make_backend(
