@@ -1,4 +1,4 @@
-# The paper's reported numbers that RESULTS.md puts beside ours (mjx_vcf.report.compare_reference).
+# The paper's reported numbers that RESULTS.md puts beside ours (mjx_vcf.experiments.paper.compare_reference).
 # Source: /work/shared/paper.md ("VLM-Verified Counterfactual Hindsight for Sparse-Reward
 # Manipulation"). `wording` quotes the paper; `horizon` is the training budget the paper states for
 # that number (Figure 1's caption: Uniform and PER at 3M, HER at 250k, vlm_cf and verified_cf at

@@ -398,11 +398,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _grid_commands(subparsers: Any) -> None:
-    """``mjx-vcf grid`` / ``mjx-vcf report`` (issue 7), imported lazily: grid.py imports this module."""
-    from mjx_vcf import grid, report
+    """``mjx-vcf grid`` / ``mjx-vcf report`` (issue 7), from :mod:`mjx_vcf.experiments.cli`."""
+    from mjx_vcf.experiments.cli import add
 
-    grid.add(subparsers)
-    report.add(subparsers)
+    add(subparsers)
 
 
 _EXTRA_COMMANDS.append(_grid_commands)

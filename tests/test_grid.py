@@ -16,11 +16,18 @@ import numpy as np
 import pytest
 import yaml
 
-from mjx_vcf import grid as grid_mod
-from mjx_vcf import report as report_mod
 from mjx_vcf import runlog
 from mjx_vcf.cli import main
 from mjx_vcf.config import ConfigError
+from mjx_vcf.experiments import cell_results as cell_results_mod
+from mjx_vcf.experiments import cells as cells_mod
+from mjx_vcf.experiments import channels as channels_mod
+from mjx_vcf.experiments import layout as layout_mod
+from mjx_vcf.experiments import paper as paper_mod
+from mjx_vcf.experiments import spec as spec_mod
+from mjx_vcf.experiments import stats as stats_mod
+from mjx_vcf.experiments import table1 as table1_mod
+from mjx_vcf.experiments import workers as workers_mod
 
 # The trainer settings of tests/test_train.py's tiny run: the same compiled programs (shared through
 # the persistent compilation cache in conftest.py), so this file adds little compile time.
@@ -130,7 +137,7 @@ def test_parallel_workers_reproduce_the_sequential_grid(tiny_grid, tmp_path, cap
         seq_dir = os.path.join(out, "cells", "FetchReach", method)
         par_dir = os.path.join(par, "cells", "FetchReach", method)
         assert _eval_rows(par_dir) == _eval_rows(seq_dir), method
-        assert os.path.getsize(os.path.join(par_dir, grid_mod.WORKER_LOG)) > 0
+        assert os.path.getsize(os.path.join(par_dir, workers_mod.WORKER_LOG)) > 0
         runs = json.loads(_read(os.path.join(par_dir, "grid_runs.json")))
         assert [r["outcome"] for r in runs] == ["done"]
     assert _cells_csv(par)["FetchReach/her"]["mean"] == _cells_csv(out)["FetchReach/her"]["mean"]
@@ -219,15 +226,15 @@ def test_final_statistics_match_a_hand_computation(tiny_grid):
 
 
 def test_seed_stats_by_hand():
-    s = report_mod.seed_stats([0.2, 0.5, 0.8])
+    s = stats_mod.seed_stats([0.2, 0.5, 0.8])
     se = 0.3 / math.sqrt(3)
     assert (s.n, s.dof) == (3, 2)
     assert s.mean == pytest.approx(0.5) and s.sd == pytest.approx(0.3) and s.se == pytest.approx(se)
     assert (s.ci_low, s.ci_high) == pytest.approx((0.5 - T_975[2] * se, 0.5 + T_975[2] * se))
-    one = report_mod.seed_stats([0.4])
+    one = stats_mod.seed_stats([0.4])
     assert one.mean == 0.4 and math.isnan(one.se) and one.fmt() == "0.40 (n=1)" and one.fmt_ci() == "n/a"
     # Average of independent cell means: SE = sqrt(sum SE^2) / k, CI at sum(n - 1) d.f.
-    avg = report_mod.average_stats([s, report_mod.seed_stats([0.1, 0.2, 0.3])])
+    avg = stats_mod.average_stats([s, stats_mod.seed_stats([0.1, 0.2, 0.3])])
     assert avg.mean == pytest.approx(0.35) and avg.dof == 4
     assert avg.se == pytest.approx(math.sqrt(se**2 + (0.1 / math.sqrt(3)) ** 2) / 2)
 
@@ -263,7 +270,7 @@ def test_interrupted_cell_resumes_from_its_checkpoint(tiny_grid, tmp_path, capsy
     assert main(["report", copy]) == 0
     md = _read(os.path.join(copy, "RESULTS.md"))
     steps, success, _ = runlog.read_evals(run_dir)
-    latest = report_mod.seed_stats([float(v) for v in success[-1]]).fmt()
+    latest = stats_mod.seed_stats([float(v) for v in success[-1]]).fmt()
     assert f"latest evaluation at {int(steps[-1]):,} env steps/seed: {latest}" in md
     assert "not a final result" in md
     partial_row = next(line for line in md.splitlines() if line.startswith("| FetchReach | her |"))
@@ -314,17 +321,17 @@ def test_report_rebuilds_everything_from_stored_numbers(tiny_grid, tmp_path, mon
 
 def _plan(**changes):
     # Four envs per seed: the counterfactual channel forks up to 4 of them per round.
-    spec = grid_mod.spec_from_dict(
+    spec = spec_mod.spec_from_dict(
         {**TINY, "num_envs": 4, "methods": ["her", "verified-cf", "vlm-cf"], **changes}
     )
-    return {c.method: c for c in grid_mod.plan(spec)}
+    return {c.method: c for c in cells_mod.plan(spec)}
 
 
 def test_vlm_cells_need_a_usable_provider(monkeypatch):
     monkeypatch.delenv("ANTHROPIC_API_KEY", raising=False)
     cells = _plan()
     assert cells["her"].runnable and not cells["her"].needs_vlm
-    assert cells["verified-cf"].reason.startswith(grid_mod.NOT_RUN_VLM) and cells["vlm-cf"].needs_vlm
+    assert cells["verified-cf"].reason.startswith(layout_mod.NOT_RUN_VLM) and cells["vlm-cf"].needs_vlm
     cells = _plan(vlm={"provider": "anthropic"})
     assert "ANTHROPIC_API_KEY is not set" in cells["verified-cf"].reason
     monkeypatch.setenv("ANTHROPIC_API_KEY", "sk-test-not-used")
@@ -345,16 +352,16 @@ def test_stand_in_providers_are_labelled_never_as_a_vlm():
 
 def test_grid_spec_errors_are_clear(tmp_path, capsys):
     with pytest.raises(ConfigError, match="unknown grid key"):
-        grid_mod.spec_from_dict({**TINY, "metods": ["her"]})
+        spec_mod.spec_from_dict({**TINY, "metods": ["her"]})
     with pytest.raises(ConfigError, match="unknown nope"):
-        grid_mod.spec_from_dict({**TINY, "methods": ["nope"]})
+        spec_mod.spec_from_dict({**TINY, "methods": ["nope"]})
     with pytest.raises(ConfigError, match="not in this grid's methods"):
-        grid_mod.spec_from_dict({**TINY, "horizons": {"uniform": "1M"}})
+        spec_mod.spec_from_dict({**TINY, "horizons": {"uniform": "1M"}})
     with pytest.raises(ConfigError, match="grid's own keys"):
-        grid_mod.spec_from_dict({**TINY, "overrides": {"total_steps": 5}})
+        spec_mod.spec_from_dict({**TINY, "overrides": {"total_steps": 5}})
     with pytest.raises(ConfigError, match="sac.gama"):
-        grid_mod.plan(grid_mod.spec_from_dict({**TINY, "overrides": {"sac.gama": 0.9}}))
-    spec = grid_mod.spec_from_dict(
+        cells_mod.plan(spec_mod.spec_from_dict({**TINY, "overrides": {"sac.gama": 0.9}}))
+    spec = spec_mod.spec_from_dict(
         {
             **TINY,
             "methods": ["her", "per"],
@@ -362,7 +369,7 @@ def test_grid_spec_errors_are_clear(tmp_path, capsys):
         }
     )
     assert (spec.horizon("her", "FetchReach"), spec.horizon("per", "FetchReach")) == (250_000, 1_000)
-    assert [grid_mod.format_steps(s) for s in (250_000, 3_000_000, 1_600, 400)] == [
+    assert [spec_mod.format_steps(s) for s in (250_000, 3_000_000, 1_600, 400)] == [
         "250k",
         "3M",
         "1.6k",
@@ -375,7 +382,7 @@ def test_grid_spec_errors_are_clear(tmp_path, capsys):
 
 
 def test_shards_split_cells_evenly_by_horizon():
-    spec = grid_mod.spec_from_dict(
+    spec = spec_mod.spec_from_dict(
         {
             **TINY,
             "methods": ["her", "per", "uniform", "verified-cf"],
@@ -383,8 +390,8 @@ def test_shards_split_cells_evenly_by_horizon():
             "horizons": {"uniform": 1200},
         }
     )
-    cells = grid_mod.plan(spec)
-    shards = [grid_mod.shard(cells, i, 2) for i in range(2)]
+    cells = cells_mod.plan(spec)
+    shards = [cells_mod.shard(cells, i, 2) for i in range(2)]
     runnable = [[c.index for c in s if c.runnable] for s in shards]
     assert sorted(runnable[0] + runnable[1]) == [c.index for c in cells if c.runnable]
     assert not set(runnable[0]) & set(runnable[1])
@@ -397,7 +404,7 @@ def test_shards_split_cells_evenly_by_horizon():
 
 def _fake_cell(
     method: str, env: str, finals: list[float], steps: int, provider=None
-) -> report_mod.CellResult:
+) -> cell_results_mod.CellResult:
     cell = {
         "method": method,
         "env": env,
@@ -409,7 +416,7 @@ def _fake_cell(
         "dir": "x",
         "config_hash": "h",
     }
-    return report_mod.CellResult(
+    return cell_results_mod.CellResult(
         cell,
         "done",
         "",
@@ -417,15 +424,15 @@ def _fake_cell(
         np.array([0, steps]),
         np.array([[0, 0, 0], finals]),
         [1, 2, 3],
-        stats=report_mod.seed_stats(finals),
+        stats=stats_mod.seed_stats(finals),
     )
 
 
 def test_paper_comparison_statements():
     ref = {"method": "her", "env": "FetchSlide", "horizon": 250_000, "success": 0.18, "wording": "w"}
-    same = report_mod.compare_reference(ref, [_fake_cell("her", "FetchSlide", [0.15, 0.2, 0.25], 250_000)])
+    same = paper_mod.compare_reference(ref, [_fake_cell("her", "FetchSlide", [0.15, 0.2, 0.25], 250_000)])
     assert "inside our 95% CI" in same["statement"] and "horizon" not in same["statement"]
-    far = report_mod.compare_reference(ref, [_fake_cell("her", "FetchSlide", [0.6, 0.62, 0.64], 500_000)])
+    far = paper_mod.compare_reference(ref, [_fake_cell("her", "FetchSlide", [0.6, 0.62, 0.64], 500_000)])
     assert "different horizon (ours 500k, paper 250k)" in far["statement"]
     assert "ours differ: higher by 0.44" in far["statement"]
     vref = {
@@ -435,7 +442,7 @@ def test_paper_comparison_statements():
         "success": 0.617,
         "wording": "w",
     }
-    stand_in = report_mod.compare_reference(
+    stand_in = paper_mod.compare_reference(
         vref, [_fake_cell("verified-cf", "FetchSlide", [0.6, 0.6, 0.6], 500_000, provider="geometric")]
     )
     assert "provider=geometric" in stand_in["statement"] and "not a VLM" in stand_in["statement"]
@@ -507,8 +514,8 @@ def test_table1_from_probe_outputs_with_fisher(tmp_path):
         )
         == 0
     )
-    runs, notes = report_mod.find_probe_runs([str(tmp_path)])
-    rows = {r["id"]: r for r in report_mod.table1_rows(runs)}
+    runs, notes = table1_mod.find_probe_runs([str(tmp_path)])
+    rows = {r["id"]: r for r in table1_mod.table1_rows(runs)}
     assert not notes and set(rows) == {
         "ACHIEVED_GOAL/anthropic:opus",
         "ACHIEVED_GOAL/openai-compatible:gpt-4o",
@@ -519,16 +526,16 @@ def test_table1_from_probe_outputs_with_fisher(tmp_path):
     assert opus["plausibility"]["mean"] == pytest.approx(0.45)
     assert opus["plausibility"]["se"] == pytest.approx(np.std([0.2, 0.4, 0.6, 0.6], ddof=1) / 2)
     assert rows["ALL/geometric:rules-v1"]["plausibility"]["n"] == 0
-    c = report_mod.table1_contrast(
+    c = table1_mod.table1_contrast(
         list(rows.values()), ["ACHIEVED_GOAL/openai-compatible:gpt-4o", "ACHIEVED_GOAL/anthropic:opus"]
     )
     assert (c["a"], c["b"]) == ([0, 6], [4, 4]) and c["p_value"] == pytest.approx(1 / 210)
-    section = report_mod._table1_section(
+    section = table1_mod.table1_section(
         [str(tmp_path)], ["ACHIEVED_GOAL/openai-compatible:gpt-4o", "ACHIEVED_GOAL/anthropic:opus"], None
     )
     assert "4/4 (100%)" in section["markdown"] and "p = 0.00476" in section["markdown"]
     assert "0.45 ± 0.10" in section["markdown"]
-    empty = report_mod._table1_section([str(tmp_path / "none")], None, None)
+    empty = table1_mod.table1_section([str(tmp_path / "none")], None, None)
     assert empty["markdown"].startswith("No probe data") and empty["rows"] == []
 
 
@@ -555,18 +562,20 @@ def test_counterfactual_channel_curves_and_section(tmp_path):
 
     def result(label, run_dir):
         cell = {"env": "FetchPush", "label": label, "seeds": [1, 2]}
-        return report_mod.CellResult(cell, "done", "", str(run_dir), np.zeros(0), np.zeros((0, 2)), [1, 2])
+        return cell_results_mod.CellResult(
+            cell, "done", "", str(run_dir), np.zeros(0), np.zeros((0, 2)), [1, 2]
+        )
 
-    curves = report_mod.channel_curves([result("oracle-cf", cf_dir), result("her", her_dir)])
+    curves = channels_mod.channel_curves([result("oracle-cf", cf_dir), result("her", her_dir)])
     assert [c.label for c in curves] == ["oracle-cf"]
     c = curves[0]
     assert c.steps.tolist() == [100, 200, 300]
     acc = c.acceptance
     assert np.all(np.isnan(acc[0])) and acc[1].tolist() == [0.75, 1.0] and acc[2].tolist() == [0.25, 1.0]
     assert math.isclose(c.overall_acceptance(), (3 + 2 + 1 + 4) / (4 + 2 + 4 + 4))
-    text = "\n".join(report_mod._channels_section(curves))
+    text = "\n".join(channels_mod.channels_section(curves))
     assert "| FetchPush | oracle-cf | 2.33 | 0.714 | 0.120 / 0.150 |" in text
-    paths = report_mod.plot_channels(
+    paths = channels_mod.plot_channels(
         {"envs": ["FetchPush"], "name": "t", "seeds": [1, 2]}, curves, str(tmp_path / "ch")
     )
     assert all(os.path.getsize(p) > 0 for p in paths)

@@ -123,7 +123,7 @@ def test_thread_count_is_not_part_of_a_cells_identity():
     """A grid cell trained with one thread count is the same cell with another (or with a
     config.json written before the field existed)."""
     from mjx_vcf.config import TrainConfig
-    from mjx_vcf.grid import config_hash
+    from mjx_vcf.experiments.layout import config_hash
 
     base = TrainConfig().to_dict()
     old = {k: v for k, v in base.items() if k != "threads"}

@@ -173,7 +173,7 @@ def test_a_kill_while_writing_the_summary_leaves_no_torn_file(finished_run, tmp_
 def test_a_torn_summary_is_not_a_finished_cell(tmp_path):
     """Validated on read: a torn summary.json makes the cell partial (the grid resumes it, which
     rewrites the summary), and the report shows it as such instead of crashing on it."""
-    from mjx_vcf import grid, report
+    from mjx_vcf.experiments import cell_results, layout
     from mjx_vcf.runlog import read_summary
     from tests.reliability.conftest import rel_config
 
@@ -183,16 +183,16 @@ def test_a_torn_summary_is_not_a_finished_cell(tmp_path):
     (run_dir / "config.json").write_text(json.dumps(config))
     rows = [{"kind": "eval", "env_steps": s, "success_rate": [0.5, 1.0]} for s in (0, 100)]
     (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-    cell = {"dir": "cells/her/FetchReach", "config_hash": grid.config_hash(config), "seeds": [1, 2]}
+    cell = {"dir": "cells/her/FetchReach", "config_hash": layout.config_hash(config), "seeds": [1, 2]}
     for torn in ('{"env": "FetchReach", "env_st', "[1, 2]", '{"env": "FetchReach"}', ""):
         (run_dir / "summary.json").write_text(torn)
         assert read_summary(str(run_dir)) is None
-        status = grid.cell_status(str(run_dir), cell["config_hash"])
+        status = layout.cell_status(str(run_dir), cell["config_hash"])
         assert status.status == "partial" and "summary.json is unreadable" in status.detail, torn
-        assert report.load_cell(str(tmp_path), cell).status == "partial"
+        assert cell_results.load_cell(str(tmp_path), cell).status == "partial"
     (run_dir / "summary.json").write_text(json.dumps({"env_steps_per_seed": 100, "wall_s": 3.0}))
-    assert grid.cell_status(str(run_dir), cell["config_hash"]).status == "done"
-    assert report.load_cell(str(tmp_path), cell).wall_s == 3.0
+    assert layout.cell_status(str(run_dir), cell["config_hash"]).status == "done"
+    assert cell_results.load_cell(str(tmp_path), cell).wall_s == 3.0
 
 
 RESUME_REFUSED = {  # flags beside --resume that would change what the run computes

@@ -1,0 +1,151 @@
+"""``mjx-vcf grid`` and ``mjx-vcf report``: their flags, and the commands that run a grid spec
+and rebuild a grid's report.
+
+Registered by :mod:`mjx_vcf.cli` through :func:`add`. Importing this module loads neither JAX nor
+the trainer: :func:`cmd_grid` imports the runner when a grid actually runs, so ``--help`` and
+``mjx-vcf report`` stay free of them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from typing import Any
+
+from mjx_vcf.errors import UserError, check_output_dir, parse_set
+from mjx_vcf.experiments.report import build_report
+from mjx_vcf.experiments.spec import load_spec
+
+
+def cmd_grid(args: argparse.Namespace) -> int:
+    vlm = {
+        "provider": args.vlm_provider,
+        "model": args.vlm_model,
+        "base_url": args.vlm_base_url,
+        "cassette_dir": args.vlm_cassette_dir,
+    }
+    spec = load_spec(args.spec, vlm=vlm, overrides=parse_set(args.set or []))
+    if args.compile_cache:
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    out_dir = args.out or os.path.join("results", spec.name)
+    check_output_dir(out_dir, "--out")
+    if args.jobs < 1:
+        raise UserError(f"--jobs must be >= 1, got {args.jobs}")
+    # What every parallel worker repeats (the cell selection and --out are added per worker).
+    worker_args = [args.spec]
+    for flag, value in (
+        ("--vlm-provider", args.vlm_provider),
+        ("--vlm-model", args.vlm_model),
+        ("--vlm-base-url", args.vlm_base_url),
+        ("--vlm-cassette-dir", args.vlm_cassette_dir),
+        ("--compile-cache", args.compile_cache or _active_compile_cache()),
+    ):
+        if value:
+            worker_args += [flag, value]
+    for item in args.set or []:
+        worker_args += ["--set", item]
+    if args.time_limit is not None and args.time_limit <= 0:
+        raise UserError(f"--time-limit must be > 0 seconds, got {args.time_limit}")
+    deadline = args.deadline if args.time_limit is None else time.time() + args.time_limit
+    if deadline is not None:  # one absolute deadline for the whole grid, workers included
+        worker_args += ["--deadline", repr(deadline)]
+    # The runner brings the trainer and JAX, so it is imported only here, when a grid runs.
+    from mjx_vcf.experiments.runner import run_grid
+
+    return run_grid(
+        spec,
+        out_dir,
+        only=args.only or (),
+        dry_run=args.dry_run,
+        shard_spec=args.shard,
+        stop_after=args.stop_after,
+        quiet=args.quiet,
+        report=not args.no_report,
+        jobs=args.jobs,
+        worker_args=worker_args,
+        pack=args.pack,
+        deadline=deadline,
+    )
+
+
+def _active_compile_cache() -> str | None:
+    """The persistent compilation cache this process uses, if any (workers share it)."""
+    import jax
+
+    return jax.config.jax_compilation_cache_dir or os.environ.get("JAX_COMPILATION_CACHE_DIR") or None
+
+
+def _add_grid(subparsers: Any) -> None:
+    g = subparsers.add_parser(
+        "grid",
+        help="run every (method, env) cell of a grid YAML (skip done, resume partial), then report",
+        description="Run an experiments/*.yaml grid: one Trainer run per (method, env) cell, seeds "
+        "vmapped inside it. Finished cells are skipped, interrupted ones resume from their checkpoints.",
+    )
+    g.add_argument("spec", help="grid YAML, e.g. experiments/fig1.yaml")
+    g.add_argument("--out", help="output directory (default results/<grid name>)")
+    g.add_argument("--only", action="append", metavar="KEY=VALUE,...", help="e.g. method=her,env=FetchSlide")
+    g.add_argument("--dry-run", action="store_true", help="list the cells and their status; train nothing")
+    g.add_argument("--vlm-provider", help="anthropic | openai-compatible | replay | geometric | oracle")
+    g.add_argument("--vlm-model", help="model id for the VLM cells")
+    g.add_argument("--vlm-base-url", help="openai-compatible server URL")
+    g.add_argument("--vlm-cassette-dir", help="recorded answers for --vlm-provider replay")
+    g.add_argument("--set", action="append", metavar="KEY=VALUE", help="trainer override for every cell")
+    g.add_argument("--shard", metavar="I/N", help="run only shard I of N (balanced by horizon)")
+    g.add_argument("--stop-after", type=float, metavar="SECONDS", help="start no new cell after this long")
+    g.add_argument(
+        "--time-limit",
+        type=float,
+        metavar="SECONDS",
+        help="stop training this long after the start: running cells checkpoint at their last round "
+        "boundary that fits and stay partial (the next invocation resumes them); for time-limited machines",
+    )
+    g.add_argument("--deadline", type=float, help=argparse.SUPPRESS)  # --time-limit, as passed to workers
+    g.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        metavar="K",
+        help="train up to K cells at once, one worker process each (overlaps compiles; shares the GPU)",
+    )
+    g.add_argument(
+        "--pack",
+        action="store_true",
+        help="train each env's cells as one packed program (physics compiled once, stepped as one batch; "
+        "same numbers as cell-by-cell)",
+    )
+    g.add_argument("--compile-cache", metavar="DIR", help="persistent XLA compilation cache directory")
+    g.add_argument("--quiet", action="store_true", help="no per-chunk trainer progress lines")
+    g.add_argument("--no-report", action="store_true", help="skip the report at the end")
+    g.set_defaults(func=cmd_grid)
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    paths = build_report(
+        args.out_dir, probe_dirs=args.probes, contrast=args.contrast, reference_path=args.reference
+    )
+    for key, value in paths.items():
+        print(f"{key}: {', '.join(value) if isinstance(value, list) else value}")
+    return 0
+
+
+def _add_report(subparsers: Any) -> None:
+    r = subparsers.add_parser(
+        "report",
+        help="rebuild a grid's tables, Figure 1, learning curves, Table 1 and RESULTS.md (no training)",
+    )
+    r.add_argument("out_dir", help="a grid output directory, e.g. results/fig1")
+    r.add_argument("--probes", action="append", metavar="DIR", help="VLM probe output dir(s) for Table 1")
+    r.add_argument("--contrast", nargs=2, metavar=("ROW_A", "ROW_B"), help="Table-1 rows for Fisher's test")
+    r.add_argument("--reference", help="paper reference YAML (default: the grid's)")
+    r.set_defaults(func=cmd_report)
+
+
+def add(subparsers: Any) -> None:
+    """Register ``mjx-vcf grid`` and ``mjx-vcf report`` (called from mjx_vcf.cli's _EXTRA_COMMANDS)."""
+    _add_grid(subparsers)
+    _add_report(subparsers)
