@@ -34,8 +34,8 @@ import numpy as np
 
 import envs
 from benchmarks.common import machine, machine_tag
-from envs.parity import wilson_interval as wilson
 from envs.scripted import rollout, scripted_policy
+from mjx_vcf.experiments.stats import wilson_interval as wilson
 
 
 def closed_loop(env, keys: jax.Array, horizon: int):

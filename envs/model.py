@@ -13,8 +13,9 @@ Two collision models:
   1. Robot link meshes become visual-only (``contype = conaffinity = 0``, margin 0). In
      gymnasium's Fetch the contacts that actually occur are floor-base, table-object,
      finger-table, finger-object and floor-object (counted over random and scripted episodes by
-     ``python -m envs.parity FetchPush --contacts``); link-link self contacts and palm contacts are
-     rare. The finger boxes, the object, the table and the floor keep their original geometry.
+     ``python -m mjx_vcf.experiments.parity FetchPush --contacts``); link-link self contacts and
+     palm contacts are rare. The finger boxes, the object, the table and the floor keep their
+     original geometry.
   2. A thin box under the base that collides with the floor only (bit 2 of
      contype/conaffinity): the base mesh resting on the floor is the most frequent contact of all,
      and removing it shifts the arm's steady state enough to move a pushed block by ~2 cm.

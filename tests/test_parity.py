@@ -1,5 +1,5 @@
 """Parity of our Fetch envs with the real gymnasium-robotics ``Fetch*-v4`` (small versions of the
-sections of ``python -m envs.parity``; PARITY.md has the full-size numbers)."""
+sections of ``python -m mjx_vcf.experiments.parity``; PARITY.md has the full-size numbers)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs import parity
 from envs.tasks import TASKS
+from mjx_vcf.experiments import parity, parity_gym, parity_replay, parity_text, stats
 
 TASK_NAMES = list(TASKS)
 
@@ -23,7 +23,7 @@ def gym_envs():
 
     def get(task: str):
         if task not in cache:
-            cache[task] = parity.make_gym(task)
+            cache[task] = parity_gym.make_gym(task)
         return cache[task]
 
     yield get
@@ -55,8 +55,8 @@ def test_c_backend_reproduces_gymnasium_bit_for_bit(make_env, gym_envs, task):
     gym_env = gym_envs(task)
     env = make_env(task, backend="mujoco", collision="original")
     steps = 8
-    ep = parity.run_gym_episode(gym_env, TASKS[task], 5, parity.random_policy(5))
-    state = env.reset_to(parity.transfer(env.physics, env.model, ep.state0), ep.goal)
+    ep = parity_gym.run_gym_episode(gym_env, TASKS[task], 5, parity_gym.random_policy(5))
+    state = env.reset_to(parity_replay.transfer(env.physics, env.model, ep.state0), ep.goal)
     step = jax.jit(env.step)
     gym_env.reset(seed=5)
     for t in range(steps):
@@ -91,11 +91,11 @@ def test_replay_is_exact_on_original_and_not_on_trimmed(gym_envs):
     task = TASKS["FetchPush"]
     gym_env = gym_envs("FetchPush")
     cfg = parity.Config(dyn_episodes=1, seed=2)
-    episodes = {"random": [parity.run_gym_episode(gym_env, task, 7, parity.random_policy(7))]}
+    episodes = {"random": [parity_gym.run_gym_episode(gym_env, task, 7, parity_gym.random_policy(7))]}
     variants = {v.label: v for v in parity._our_variants(task, cfg)}
     for label, exact in (("mujoco-original", True), ("mujoco-trimmed", False)):
         ep = episodes["random"][0]
-        qpos, qvel = parity.Replayer(variants[label])([ep.state0], ep.actions[None])
+        qpos, qvel = parity_replay.Replayer(variants[label])([ep.state0], ep.actions[None])
         diff = max(np.max(np.abs(qpos[0] - ep.qpos)), np.max(np.abs(qvel[0] - ep.qvel)))
         assert (diff == 0) == exact, (label, diff)
 
@@ -111,12 +111,12 @@ def test_contact_pair_classification(make_env):
 
 
 def test_statistics_helpers():
-    lo, hi = parity.wilson_interval(50, 100)
+    lo, hi = stats.wilson_interval(50, 100)
     assert lo == pytest.approx(0.4038, abs=1e-3) and hi == pytest.approx(0.5962, abs=1e-3)
-    assert parity.wilson_interval(0, 20)[0] == 0.0 and parity.wilson_interval(20, 20)[1] == 1.0
-    assert parity.fisher_p(50, 100, 50, 100) == pytest.approx(1.0)
-    assert parity.fisher_p(90, 100, 50, 100) < 1e-6
-    assert parity.mcnemar_p(0, 0) == 1.0 and parity.mcnemar_p(0, 12) < 1e-3
+    assert stats.wilson_interval(0, 20)[0] == 0.0 and stats.wilson_interval(20, 20)[1] == 1.0
+    assert stats.fisher_p(50, 100, 50, 100) == pytest.approx(1.0)
+    assert stats.fisher_p(90, 100, 50, 100) < 1e-6
+    assert stats.mcnemar_p(0, 0) == 1.0 and stats.mcnemar_p(0, 12) < 1e-3
 
 
 def test_report_formats(gym_envs):
@@ -125,7 +125,7 @@ def test_report_formats(gym_envs):
         parity.Config(), obs_states=10, resets=50, sections=("constants", "obs", "reset")
     )
     report = parity.run_task("FetchReach", cfg)
-    text, md = parity.format_report(report), parity.format_report(report, markdown=True)
+    text, md = parity_text.format_report(report), parity_text.format_report(report, markdown=True)
     assert "observation" in text and "KS p" in text
     assert md.startswith("## FetchReach") and "| coordinate | KS p |" in md
     assert json.loads(json.dumps(report))["obs"]["states"] == 10

@@ -9,7 +9,6 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs import parity
 from envs.scripted import (
     GymnasiumController,
     launch_velocity,
@@ -18,6 +17,7 @@ from envs.scripted import (
     slide_displacement,
 )
 from envs.tasks import TASKS
+from mjx_vcf.experiments import parity_gym, parity_replay
 
 # Final-step success over 20 episodes of our mujoco-trimmed env (PARITY.md: Reach, Push and
 # PickAndPlace ~100%, Slide ~35-45% over 100 episodes).
@@ -68,12 +68,12 @@ def test_gymnasium_adapter_drives_gymnasium_like_our_rollout(make_env):
     """The numpy adapter runs the same jitted controller: from gymnasium's initial state, on the
     original model (bit-exact physics), gymnasium and our scan take the same actions."""
     task = TASKS["FetchPush"]
-    gym_env = parity.make_gym("FetchPush")
+    gym_env = parity_gym.make_gym("FetchPush")
     controller = GymnasiumController("FetchPush")
-    ep = parity.run_gym_episode(gym_env, task, 11, controller, controller.reset)
+    ep = parity_gym.run_gym_episode(gym_env, task, 11, controller, controller.reset)
     gym_env.close()
     env = make_env("FetchPush", backend="mujoco", collision="original")
-    state = env.reset_to(parity.transfer(env.physics, env.model, ep.state0), ep.goal)
+    state = env.reset_to(parity_replay.transfer(env.physics, env.model, ep.state0), ep.goal)
     actions, final, success = jax.jit(lambda s: rollout(env, s, scripted_policy("FetchPush"), 50))(state)
     assert ep.actions.dtype == np.float32
     np.testing.assert_allclose(np.asarray(actions), ep.actions, atol=1e-4)

@@ -1,9 +1,11 @@
-"""The statistics of the experiment reports: mean ± SE over seeds with Student-t intervals, and
-Fisher's exact test of two proportions.
+"""The statistics of the experiment reports, in one place: mean ± SE over seeds with Student-t
+intervals (the grid report), and the binomial and paired tests of the parity suite.
 
 Seeds follow the paper (Appendix D): a cell's final success is each seed's last evaluation,
 reported as mean ± SE over seeds with SE = s / sqrt(n) and a 95% CI from the t distribution at
-n - 1 degrees of freedom. scipy is imported when a test or interval is computed.
+n - 1 degrees of freedom. Success counts get Wilson score intervals, Fisher's exact test
+(independent samples) and McNemar's exact test (paired samples). scipy is imported when a test or
+interval is computed.
 """
 
 from __future__ import annotations
@@ -94,14 +96,59 @@ def se_over_seeds(success: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------------
-# Success counts: Fisher's exact test
+# Success counts: Wilson intervals, Fisher's and McNemar's exact tests
 # ------------------------------------------------------------------------------------------------
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score 95% interval of a binomial proportion (sane at 0 and n successes)."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def fisher_exact(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float]:
+    """Two-sided Fisher exact test of equal proportions, k1 of n1 vs k2 of n2: (odds ratio, p)."""
+    from scipy import stats
+
+    odds, p = stats.fisher_exact([[k1, n1 - k1], [k2, n2 - k2]], alternative="two-sided")
+    return float(odds), float(p)
+
+
+def fisher_p(k1: int, n1: int, k2: int, n2: int) -> float:
+    """Two-sided Fisher exact test of equal success proportions: its p-value."""
+    return fisher_exact(k1, n1, k2, n2)[1]
 
 
 def fisher_contrast(a: tuple[int, int], b: tuple[int, int]) -> dict[str, Any]:
     """Two-sided Fisher's exact test of equal collapse proportions, (k_a of n_a) vs (k_b of n_b)."""
+    (ka, na), (kb, nb) = a, b
+    odds, p = fisher_exact(ka, na, kb, nb)
+    return {"a": [ka, na], "b": [kb, nb], "odds_ratio": odds, "p_value": p}
+
+
+def mcnemar_p(only_a: int, only_b: int) -> float:
+    """Exact McNemar test on the discordant pairs of a paired comparison."""
     from scipy import stats
 
-    (ka, na), (kb, nb) = a, b
-    odds, p = stats.fisher_exact([[ka, na - ka], [kb, nb - kb]], alternative="two-sided")
-    return {"a": [ka, na], "b": [kb, nb], "odds_ratio": float(odds), "p_value": float(p)}
+    n = only_a + only_b
+    return 1.0 if n == 0 else float(stats.binomtest(only_a, n, 0.5).pvalue)
+
+
+# ------------------------------------------------------------------------------------------------
+# Errors
+# ------------------------------------------------------------------------------------------------
+
+
+def summarize(err: np.ndarray) -> dict[str, float]:
+    """Median / 95th percentile / max of an error array and the mean of its last step."""
+    return {
+        "median": float(np.median(err)),
+        "p95": float(np.percentile(err, 95)),
+        "max": float(np.max(err)),
+        "final_mean": float(np.mean(err[:, -1])),
+    }

@@ -1,6 +1,6 @@
 """Parity suite: our Fetch envs against the real gymnasium-robotics ``Fetch*-v4`` envs.
 
-``python -m envs.parity FetchPush`` (or ``all``) prints, per task:
+``python -m mjx_vcf.experiments.parity FetchPush`` (or ``all``) prints, per task:
 
 * **constants**: every :class:`~envs.tasks.TaskSpec` number against the gymnasium env's
   attributes, and our env-setup snapshot against gymnasium's post-setup state;
@@ -19,10 +19,13 @@
   95% intervals, Fisher's exact test (independent resets) and McNemar's exact test (the same
   initial states).
 
-gymnasium is never re-implemented here: its side is always ``gym.make(...)`` stepped through its
-public API, and its ``MjData`` is only read. Our side goes through :class:`envs.base.FetchEnv`
-and the physics backends; the only simulation code written here is the scan that replays an
-action sequence through a backend's ``step``.
+gymnasium is never re-implemented here: its side (:mod:`mjx_vcf.experiments.parity_gym`) is always
+``gym.make(...)`` stepped through its public API, and its ``MjData`` is only read. Our side
+(:mod:`mjx_vcf.experiments.parity_replay`) goes through :class:`envs.base.FetchEnv` and the physics
+backends; the only simulation code of the suite is the scan that replays an action sequence
+through a backend's ``step``. This module runs the sections and the command line; the report is
+printed by :mod:`mjx_vcf.experiments.parity_text`, its statistics are
+:mod:`mjx_vcf.experiments.stats`.
 """
 
 from __future__ import annotations
@@ -30,11 +33,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -45,343 +47,25 @@ from scipy import stats
 
 import envs
 from envs.base import FetchEnv
-from envs.model import (
-    _named,
-    _puck_prism_vertices,
-    build_spec,
-    env_setup_snapshot,
-    model_index,
-    reset_mocap_welds,
-)
-from envs.physics import MjxPhysics, MujocoPhysics, Sensors, host_sensors
+from envs.physics import Sensors
 from envs.scripted import GymnasiumController, rollout, scripted_policy
 from envs.tasks import TASKS, TaskSpec
-
-_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+from mjx_vcf.experiments.parity_gym import (
+    GymEpisode,
+    geom_label,
+    get_state,
+    make_gym,
+    random_policy,
+    run_gym_episode,
+)
+from mjx_vcf.experiments.parity_replay import Replayer, Variant, positions, transfer, trimming_variants
+from mjx_vcf.experiments.parity_text import format_report
+from mjx_vcf.experiments.stats import fisher_p, mcnemar_p, summarize, wilson_interval
 
 
 def log(msg: str) -> None:
     """Progress line on stderr (the report itself goes to stdout)."""
     print(f"[parity {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
-
-
-# --------------------------------------------------------------------------------------------
-# gymnasium side
-# --------------------------------------------------------------------------------------------
-
-
-def make_gym(task: str):
-    """The real gymnasium-robotics env (``gym.make``, all default wrappers)."""
-    import gymnasium as gym
-    import gymnasium_robotics
-
-    gym.register_envs(gymnasium_robotics)
-    return gym.make(TASKS[task].gym_id)
-
-
-def get_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
-    """The float64 integration state (qpos, qvel, warmstart, mocap, ctrl, time, ...)."""
-    out = np.empty(mujoco.mj_stateSize(model, _STATE))
-    mujoco.mj_getState(model, data, out, _STATE)
-    return out
-
-
-@dataclasses.dataclass
-class GymEpisode:
-    """One gymnasium episode: its start, the actions taken and what gymnasium reported."""
-
-    state0: np.ndarray  # integration state right after reset
-    goal: np.ndarray  # [3]
-    actions: np.ndarray  # [T, 4]
-    qpos: np.ndarray  # [T, nq] after each step
-    qvel: np.ndarray  # [T, nv]
-    success: np.ndarray  # [T] info["is_success"]
-    contacts: list[list[tuple[str, str]]]  # per step: geom pairs in contact
-    obs_pairs: list[tuple[np.ndarray, tuple[np.ndarray, ...], dict[str, np.ndarray], float, float]]
-
-
-def geom_label(model: mujoco.MjModel, g: int) -> str:
-    """Geom name, or ``<body>`` for unnamed geoms (the Fetch tables are unnamed in some XMLs)."""
-    name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g)
-    return name or f"<{mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, model.geom_bodyid[g])}>"
-
-
-def contact_pairs(model: mujoco.MjModel, data: mujoco.MjData) -> list[tuple[str, str]]:
-    """Distinct geom pairs with an active contact in ``data`` (sorted labels)."""
-    pairs = set()
-    for i in range(data.ncon):
-        c = data.contact[i]
-        pairs.add(tuple(sorted((geom_label(model, c.geom1), geom_label(model, c.geom2)))))
-    return sorted(pairs)
-
-
-def run_gym_episode(
-    gym_env,
-    task: TaskSpec,
-    seed: int,
-    policy: Callable[[dict[str, np.ndarray]], np.ndarray],
-    reset_policy: Callable[[dict[str, np.ndarray]], None] | None = None,
-    record_obs: bool = False,
-) -> GymEpisode:
-    """Reset gymnasium with ``seed`` and step it 50 times with ``policy(obs)``.
-
-    With ``record_obs`` every visited state's gymnasium obs/reward/success is kept together with
-    our :class:`Sensors` readings of the same ``MjData`` (for the obs section).
-    """
-    u = gym_env.unwrapped
-    model, data = u.model, u.data
-    index = model_index(model, task)
-    obs, _ = gym_env.reset(seed=seed)
-    if reset_policy is not None:
-        reset_policy(obs)
-    state0 = get_state(model, data)
-    goal = u.goal.copy()
-    actions, qpos, qvel, success, contacts, obs_pairs = [], [], [], [], [], []
-
-    def record(o, reward, is_success):
-        if record_obs:
-            sensors = host_sensors(model, index, task.has_object, data)
-            obs_pairs.append(
-                (u.goal.copy(), sensors, {k: v.copy() for k, v in o.items()}, reward, is_success)
-            )
-
-    record(
-        obs,
-        float(u.compute_reward(obs["achieved_goal"], u.goal, {})),
-        float(u._is_success(obs["achieved_goal"], u.goal)),
-    )
-    for _ in range(task.max_episode_steps):
-        action = np.asarray(policy(obs), dtype=np.float32)
-        obs, reward, _, _, info = gym_env.step(action)
-        actions.append(action)
-        qpos.append(data.qpos.copy())
-        qvel.append(data.qvel.copy())
-        success.append(float(info["is_success"]))
-        contacts.append(contact_pairs(model, data))
-        record(obs, float(reward), float(info["is_success"]))
-    return GymEpisode(
-        state0,
-        goal,
-        np.array(actions),
-        np.array(qpos),
-        np.array(qvel),
-        np.array(success),
-        contacts,
-        obs_pairs,
-    )
-
-
-def random_policy(seed: int) -> Callable[[dict[str, np.ndarray]], np.ndarray]:
-    """Uniform actions in float32, the dtype of gymnasium's Fetch action space (and of ours)."""
-    rng = np.random.default_rng(seed)
-    return lambda obs: rng.uniform(-1.0, 1.0, size=4).astype(np.float32)
-
-
-# --------------------------------------------------------------------------------------------
-# our side: envs, model variants, replay
-# --------------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class Variant:
-    """A physics backend to compare against gymnasium, with a label."""
-
-    label: str
-    physics: Any  # MujocoPhysics or MjxPhysics
-    model: mujoco.MjModel
-    description: str
-
-
-def _variant_from_spec(task: TaskSpec, label: str, spec: mujoco.MjSpec, description: str) -> Variant:
-    """A C-MuJoCo backend on an edited spec, built exactly as envs.model builds its models."""
-    model = spec.compile()
-    reset_mocap_welds(model)
-    physics = MujocoPhysics(model, task, model_index(model, task), env_setup_snapshot(model, task))
-    return Variant(label, physics, model, description)
-
-
-def trimming_variants(task: TaskSpec) -> list[Variant]:
-    """Models between the original and the trimmed one, to measure what each edit costs.
-
-    * ``original-no-base-contact``: the original model with only the base mesh's collisions off
-      (what dropping the base-floor contact alone does);
-    * ``trimmed-no-base-box``: edit 1 alone (robot meshes visual-only, no base-floor contact);
-    * ``trimmed-box-margin0``: the trimmed model with the base box's margin 0 instead of the base
-      mesh's 1 mm (as envs/model.py built it before the fix: such a box touches the floor only
-      once the base has sunk into it);
-    * Slide ``trimmed-cylinder``: edits 1+2 only (the original cylinder puck, 1 mm finger margins);
-    * Slide ``trimmed-finger-margin``: the prism, but the fingers keep their 1 mm margin (C MuJoCo
-      only: MJX has no margin for box-mesh pairs), to split edit 3's cost into its two parts;
-    * Slide ``trimmed-prism64``: edit 3 with a 64-sided prism instead of 16 sides.
-    """
-    fingers = ("robot0:r_gripper_finger_link", "robot0:l_gripper_finger_link")
-
-    def variant(
-        label: str, description: str, collision: str, edit: Callable[[mujoco.MjSpec], None]
-    ) -> Variant:
-        spec = build_spec(task, collision)
-        edit(spec)
-        return _variant_from_spec(task, f"mujoco-{label}", spec, description)
-
-    def set_attrs(*names: str, **attrs: Any) -> Callable[[mujoco.MjSpec], None]:
-        def edit(spec: mujoco.MjSpec) -> None:
-            for name in names:
-                for k, v in attrs.items():
-                    setattr(_named(spec.geoms, name), k, v)
-
-        return edit
-
-    out = [
-        variant(
-            "original-no-base-contact",
-            "original, base mesh not colliding",
-            "original",
-            set_attrs("robot0:base_link", contype=0, conaffinity=0),
-        ),
-        variant(
-            "trimmed-no-base-box",
-            "edit 1 only: no base-floor contact",
-            "trimmed",
-            set_attrs("robot0:base_floor_box", contype=0),
-        ),
-        variant(
-            "trimmed-box-margin0",
-            "trimmed, base box margin 0",
-            "trimmed",
-            set_attrs("robot0:base_floor_box", margin=0.0),
-        ),
-    ]
-    if task.name == "FetchSlide":
-
-        def cylinder(spec: mujoco.MjSpec) -> None:
-            set_attrs("object0", contype=1, conaffinity=1)(spec)
-            set_attrs("object0_collision", contype=0, conaffinity=0)(spec)
-            set_attrs(*fingers, margin=0.001)(spec)
-
-        def prism64(spec: mujoco.MjSpec) -> None:
-            puck = _named(spec.geoms, "object0")
-            verts = _puck_prism_vertices(float(puck.size[0]), float(puck.size[1]), 64)
-            _named(spec.meshes, "object0_prism").uservert = verts.ravel().tolist()
-
-        out += [
-            variant("trimmed-cylinder", "edits 1+2: puck stays a cylinder", "trimmed", cylinder),
-            variant(
-                "trimmed-finger-margin",
-                "trimmed, 1 mm finger margins",
-                "trimmed",
-                set_attrs(*fingers, margin=0.001),
-            ),
-            variant("trimmed-prism64", "edit 3 with a 64-sided prism", "trimmed", prism64),
-        ]
-    return out
-
-
-def transfer(physics: Any, model: mujoco.MjModel, state: np.ndarray) -> Any:
-    """A backend physics value holding gymnasium's integration ``state`` (taken right after a
-    reset, where gymnasium's data has just had a forward pass, so ours gets one too)."""
-    data = mujoco.MjData(model)
-    mujoco.mj_setState(model, data, state, _STATE)
-    mujoco.mj_forward(model, data)
-    return physics.from_mjdata(data)
-
-
-class Replayer:
-    """Open-loop replay of action sequences through a backend's ``step``, batched and jitted.
-
-    Returns per-step qpos/qvel (float64 on the host): positions are then computed from them by
-    the same forward kinematics on both sides, so identical states give exactly zero error.
-    """
-
-    def __init__(self, variant: Variant):
-        self.variant = variant
-        phys = variant.physics
-        is_mjx = isinstance(phys, MjxPhysics)
-
-        def one(p0, actions):
-            def body(p, a):
-                p, _ = phys.step(p, a)
-                return p, ((p.qpos, p.qvel) if is_mjx else p)
-
-            return jax.lax.scan(body, p0, actions)[1]
-
-        self._run = jax.jit(jax.vmap(one))
-        self._is_mjx = is_mjx
-
-    def __call__(self, states: Sequence[np.ndarray], actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        v = self.variant
-        p0 = [transfer(v.physics, v.model, s) for s in states]
-        p0 = jax.tree.map(lambda *xs: jnp.stack(xs), *p0)
-        out = self._run(p0, jnp.asarray(actions, jnp.float32))
-        if self._is_mjx:
-            qpos, qvel = (np.asarray(x, np.float64) for x in out)
-            return qpos, qvel
-        bits = np.asarray(out)
-        full = bits.reshape(-1, bits.shape[-1]).view(np.float64)
-        data = mujoco.MjData(v.model)
-        qpos, qvel = [], []
-        for row in full:
-            mujoco.mj_setState(v.model, data, row[: v.physics.state_size], _STATE)
-            qpos.append(data.qpos.copy())
-            qvel.append(data.qvel.copy())
-        lead = bits.shape[:-1]
-        return np.array(qpos).reshape(*lead, -1), np.array(qvel).reshape(*lead, -1)
-
-
-def positions(model: mujoco.MjModel, task: TaskSpec, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Grip-site and object-site positions [..., 3] of qpos [..., nq] by forward kinematics."""
-    idx = model_index(model, task)
-    data = mujoco.MjData(model)
-    flat = qpos.reshape(-1, qpos.shape[-1])
-    grip, obj = np.empty((len(flat), 3)), np.zeros((len(flat), 3))
-    for i, q in enumerate(flat):
-        data.qpos[:] = q
-        mujoco.mj_kinematics(model, data)
-        grip[i] = data.site_xpos[idx.grip_site]
-        if task.has_object:
-            obj[i] = data.site_xpos[idx.object_site]
-    return grip.reshape(*qpos.shape[:-1], 3), obj.reshape(*qpos.shape[:-1], 3)
-
-
-# --------------------------------------------------------------------------------------------
-# statistics
-# --------------------------------------------------------------------------------------------
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """Wilson score 95% interval of a binomial proportion (sane at 0 and n successes)."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
-
-
-def fisher_p(k1: int, n1: int, k2: int, n2: int) -> float:
-    """Two-sided Fisher exact test of equal success proportions."""
-    return float(stats.fisher_exact([[k1, n1 - k1], [k2, n2 - k2]]).pvalue)
-
-
-def mcnemar_p(only_a: int, only_b: int) -> float:
-    """Exact McNemar test on the discordant pairs of a paired comparison."""
-    n = only_a + only_b
-    return 1.0 if n == 0 else float(stats.binomtest(only_a, n, 0.5).pvalue)
-
-
-def summarize(err: np.ndarray) -> dict[str, float]:
-    """Median / 95th percentile / max of an error array and the mean of its last step."""
-    return {
-        "median": float(np.median(err)),
-        "p95": float(np.percentile(err, 95)),
-        "max": float(np.max(err)),
-        "final_mean": float(np.mean(err[:, -1])),
-    }
-
-
-# --------------------------------------------------------------------------------------------
-# the sections
-# --------------------------------------------------------------------------------------------
 
 
 @dataclasses.dataclass
@@ -743,150 +427,10 @@ def run_task(task_name: str, cfg: Config) -> dict[str, Any]:
     return report
 
 
-# --------------------------------------------------------------------------------------------
-# printing
-# --------------------------------------------------------------------------------------------
-
-
-def _fmt(x: float) -> str:
-    if x == 0:
-        return "0"
-    return f"{x:.2e}" if abs(x) < 1e-3 or abs(x) >= 1e4 else f"{x:.4f}"
-
-
-def _mm(x: float) -> str:
-    return f"{x * 1000:.3f}" if x >= 1e-6 or x == 0 else f"{x * 1000:.1e}"
-
-
-def format_report(r: dict[str, Any], markdown: bool = False) -> str:
-    """Human-readable report (plain text or markdown tables)."""
-    lines: list[str] = []
-    h = (lambda s: f"### {s}") if markdown else (lambda s: f"== {s} ==")
-
-    def table(header: list[str], rows: list[list[str]]) -> None:
-        if markdown:
-            lines.append("| " + " | ".join(header) + " |")
-            lines.append("|" + "---|" * len(header))
-            lines.extend("| " + " | ".join(row) + " |" for row in rows)
-        else:
-            widths = [max(len(str(x)) for x in col) for col in zip(header, *rows, strict=True)]
-            for row in [header, *rows]:
-                lines.append("  ".join(str(x).ljust(w) for x, w in zip(row, widths, strict=True)))
-        lines.append("")
-
-    lines.append(("## " if markdown else "#### ") + f"{r['task']}  ({r['seconds']:.0f} s)")
-    lines.append("")
-    if "constants" in r:
-        c = r["constants"]
-        lines.append(h("constants"))
-        lines.append(f"TaskSpec fields that differ from gymnasium: {c['mismatched_fields'] or 'none'}")
-        lines.append(
-            "env-setup snapshot vs gymnasium, max |diff|: original "
-            + ", ".join(f"{k} {_fmt(v)}" for k, v in c["snapshot_original_max_abs_diff"].items())
-            + "; trimmed "
-            + ", ".join(f"{k} {_fmt(v)}" for k, v in c["snapshot_trimmed_max_abs_diff"].items())
-        )
-        lines.append("")
-    if "obs" in r:
-        o = r["obs"]
-        lines.append(h("observation"))
-        lines.append(
-            f"{o['states']} states: max |ours - gym| "
-            + ", ".join(f"{k} {_fmt(v)}" for k, v in o["max_abs_error"].items())
-            + f" (worst entry {o['worst_observation_entry']}); reward mismatches {o['reward_mismatches']}, "
-            f"is_success mismatches {o['success_mismatches']}"
-        )
-        lines.append("")
-    if "reset" in r:
-        s = r["reset"]
-        lines.append(h("reset distribution"))
-        table(["coordinate", "KS p"], [[k, _fmt(v)] for k, v in s["ks_p"].items()])
-        lines.append(
-            f"power check, our {s['power_probe']} shifted: "
-            + ", ".join(f"by {k} -> KS p = {_fmt(p)}" for k, p in s["shifted_ks_p"].items())
-        )
-        if "goal_table_z_max_abs_diff" in s:
-            lines.append(
-                f"goal z on the table: max |z - height_offset| {_fmt(s['goal_table_z_max_abs_diff'])}"
-            )
-        if "in_the_air" in s:
-            a = s["in_the_air"]
-            lines.append(
-                f"in-the-air goals: gym {a['gym']:.3f} [{a['gym_ci'][0]:.3f}, {a['gym_ci'][1]:.3f}], "
-                f"ours {a['ours']:.3f} [{a['ours_ci'][0]:.3f}, {a['ours_ci'][1]:.3f}], Fisher p = {_fmt(a['fisher_p'])}"
-            )
-        lines.append(
-            f"reset state for gymnasium's object xy: max |diff| {_fmt(s['reset_state_max_abs_diff'])} "
-            f"(object xy float32 rounding {_fmt(s['reset_object_xy_float32_rounding'])})"
-        )
-        lines.append("")
-    if "dynamics" in r:
-        lines.append(h("dynamics vs gymnasium (per-step position error, mm)"))
-        rows = []
-        for label, d in r["dynamics"].items():
-            for kind in ("random", "scripted"):
-                e = d[kind]
-                row = [label, kind, str(e["episodes"])]
-                for part in ("grip", "object"):
-                    if part in e:
-                        row += [_mm(e[part]["median"]), _mm(e[part]["max"]), _mm(e[part]["final_mean"])]
-                    else:
-                        row += ["-", "-", "-"]
-                row.append(_fmt(e["state_max_abs_diff"]))
-                rows.append(row)
-        table(
-            [
-                "backend",
-                "actions",
-                "eps",
-                "grip median",
-                "grip max",
-                "grip final mean",
-                "object median",
-                "object max",
-                "object final mean",
-                "max abs qpos,qvel diff",
-            ],
-            rows,
-        )
-    if "contacts" in r:
-        lines.append(h("contact census (gymnasium original model, fraction of steps)"))
-        for kind, c in r["contacts"].items():
-            lines.append(
-                f"{kind}: {c['steps']} steps, {c['contact_steps']} pair-steps, dropped by trimming: "
-                f"{c['dropped_frac_of_contact_steps']:.3f}"
-            )
-            table(
-                ["pair", "steps frac", "in trimmed"],
-                [[" / ".join(p["pair"]), f"{p['steps_frac']:.3f}", p["fate"]] for p in c["pairs"][:12]],
-            )
-    if "scripted" in r:
-        lines.append(h("scripted controller success (final step)"))
-        rows = []
-        for label, s in r["scripted"].items():
-            pr = s["paired"]
-            rows.append(
-                [
-                    label,
-                    f"{s['gym']:.3f} [{s['gym_ci'][0]:.3f}, {s['gym_ci'][1]:.3f}] n={s['gym_n']}",
-                    f"{s['ours']:.3f} [{s['ours_ci'][0]:.3f}, {s['ours_ci'][1]:.3f}] n={s['ours_n']}",
-                    _fmt(s["fisher_p"]),
-                    "yes" if s["equal_within_cis"] else "NO",
-                    f"{pr['ours_success']:.3f} (both {pr['both']}, only gym {pr['only_gym']}, "
-                    f"only ours {pr['only_ours']}; McNemar p {_fmt(pr['mcnemar_p'])})",
-                ]
-            )
-        table(["backend", "gym", "ours", "Fisher p", "equal", "paired (gym's initial states)"], rows)
-    return "\n".join(lines)
-
-
-# --------------------------------------------------------------------------------------------
-# CLI
-# --------------------------------------------------------------------------------------------
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m envs.parity", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m mjx_vcf.experiments.parity", description=__doc__.split("\n\n")[0]
+    )
     parser.add_argument("task", help="task name (FetchPush, ...), a comma list of them, or 'all'")
     parser.add_argument("--episodes", type=int, default=Config.episodes, help="scripted episodes per side")
     parser.add_argument("--resets", type=int, default=Config.resets, help="resets per side")
