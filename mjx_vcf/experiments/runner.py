@@ -261,3 +261,4 @@ def _finish(out_dir: str, t_start: float, failed: int, report: bool) -> int:
     if report:
         paths = build_report(out_dir)
         print(f"[grid] report: {paths['results_md']}", flush=True)
+    return 1 if failed else 0

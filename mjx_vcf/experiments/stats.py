@@ -1,11 +1,11 @@
 """The statistics of the experiment reports, in one place: mean ± SE over seeds with Student-t
 intervals (the grid report), and the binomial and paired tests of the parity suite.
 
-Seeds follow the paper (Appendix D): a cell's final success is each seed's last evaluation,
-reported as mean ± SE over seeds with SE = s / sqrt(n) and a 95% CI from the t distribution at
-n - 1 degrees of freedom. Success counts get Wilson score intervals, Fisher's exact test
-(independent samples) and McNemar's exact test (paired samples). scipy is imported when a test or
-interval is computed.
+Seeds follow the paper (Appendix D): a cell's final success is each seed's last evaluation
+(``eval_episodes`` fresh episodes, 20 by default), reported as mean ± SE over seeds with
+SE = s / sqrt(n) and a 95% CI from the t distribution at n - 1 degrees of freedom. Success counts
+get Wilson score intervals, Fisher's exact test (independent samples) and McNemar's exact test
+(paired samples). scipy is imported when a test or interval is computed.
 """
 
 from __future__ import annotations
