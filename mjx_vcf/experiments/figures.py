@@ -1,6 +1,7 @@
 """A grid report's figures: Figure 1 (final success per env and method, mean ± SE, seeds as dots,
 horizon stamped under each bar) and the learning curves, as PNG and PDF; and the matplotlib
-helpers the other report figures share. matplotlib is imported when a figure is drawn.
+functions the other report figures share (pyplot, saving, titles). matplotlib is imported when a
+figure is drawn.
 """
 
 from __future__ import annotations
