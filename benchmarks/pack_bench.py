@@ -2,7 +2,7 @@
 
     python benchmarks/pack_bench.py --env FetchPush --methods her,per,oracle-cf --num-envs 64 --backend mjx
 
-For each method alone, then for all of them packed (mjx_vcf.train.Program of several configs:
+For each method alone, then for all of them packed (mjx_vcf.program.Program of several configs:
 one physics batch for every method's envs, the same numbers as the lone runs), it compiles the
 training and evaluation programs (timed) and times warm-up and learning rounds (train_bench's
 ``time_rounds``). It prints the compile time and round time of the set run method by method vs
@@ -25,14 +25,15 @@ import jax
 from benchmarks.common import write_result
 from benchmarks.train_bench import time_rounds
 from mjx_vcf.config import TrainConfig
-from mjx_vcf.train import HORIZON, Program
+from mjx_vcf.group import HORIZON
+from mjx_vcf.program import Program
 
 
 def hlo_size(config: TrainConfig | list[TrainConfig]) -> dict:
     """Trace (not compile) one round of the training program; the size of its HLO text is a
     machine-independent proxy for what XLA has to compile."""
-    program = Program(config)
-    states, progress = jax.eval_shape(lambda: program._init_states(program.seed_keys()))
+    program = Program(config if isinstance(config, list) else [config])
+    states, progress = jax.eval_shape(lambda: program.init_states(program.seed_keys()))
     t0 = time.perf_counter()
     text = program.run_rounds.lower(states, progress, 1).as_text()
     return {"hlo_mb": len(text) / 1e6, "trace_s": time.perf_counter() - t0}

@@ -5,7 +5,7 @@
     python benchmarks/scaling_bench.py --seeds 8                               # strong scaling
 
 For each device count d it builds the sharded training program (the seed axis split over the first
-d devices, :class:`mjx_vcf.train.Program` with a mesh) and the sharded verifier
+d devices, :class:`mjx_vcf.program.Program` with a mesh) and the sharded verifier
 (:class:`mjx_vcf.distributed.ShardedVerifier`), compiles them, then times whole calls:
 
 * training: ``run_rounds`` chunks with learning on (UTD from the config), env steps of the *real*
@@ -40,7 +40,7 @@ import envs
 from benchmarks.common import block, write_result
 from mjx_vcf import distributed, verifier
 from mjx_vcf.config import TrainConfig
-from mjx_vcf.train import Program
+from mjx_vcf.program import Program
 
 
 def forced_host_devices() -> int:
@@ -68,7 +68,7 @@ def _median_time(call: Callable[[], Any], repeats: int) -> tuple[float, float]:
 
 def time_training(config: TrainConfig, devices: int, rounds: int, repeats: int) -> dict[str, float]:
     """Env steps/s of ``rounds``-round chunks of the training program on ``devices`` devices."""
-    program = Program(config, distributed.make_mesh(devices))
+    program = Program((config,), distributed.make_mesh(devices))
     carry = list(program.init_states(program.seed_keys()))
     block(carry)
     carry[0], carry[1], _ = program.run_rounds(carry[0], carry[1], 1)  # round 0: warm-up, no updates
@@ -81,7 +81,7 @@ def time_training(config: TrainConfig, devices: int, rounds: int, repeats: int) 
     steps = rounds * program.steps_per_round * len(config.seeds)
     return {
         "seeds": len(config.seeds),
-        "padded_seeds": program.layout.size,
+        "padded_seeds": program.groups[0].layout.size,
         "seconds": t,
         "compile_plus_first_s": first,
         "env_steps_per_s": steps / t,

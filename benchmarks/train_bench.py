@@ -26,7 +26,8 @@ import numpy as np
 
 from benchmarks.common import write_result
 from mjx_vcf.config import TrainConfig
-from mjx_vcf.train import HORIZON, Program
+from mjx_vcf.group import HORIZON
+from mjx_vcf.program import Program
 
 
 def time_rounds(
@@ -36,10 +37,10 @@ def time_rounds(
     is still in the uniform-random warm-up (physics + acting + insertion, no updates), rounds
     2..rounds+1 learn at the config's UTD. One executable serves all of them: the warm-up/learning
     switch is a traced ``lax.cond``, so the learning rounds cost no extra compile. A list of
-    configs is timed as one packed Program (mjx_vcf.train.Program); the evaluation program's
+    configs is timed as one packed Program (mjx_vcf.program.Program); the evaluation program's
     compile is timed too (``eval_compile_s``). ``compile_only``: return after compiling."""
-    program = Program(config)
     configs = config if isinstance(config, list) else [config]
+    program = Program(configs)
     states, progress = program.init_states(program.seed_keys())
     t0 = time.perf_counter()
     run = program.run_rounds.lower(states, progress, 1).compile()
@@ -55,7 +56,7 @@ def time_rounds(
         states, progress, metrics = run(states, progress)
         jax.block_until_ready(states)
         times.append(time.perf_counter() - t0)
-        learning.append(float(np.asarray(program._as_groups(metrics)[0]["learning"]).mean()))
+        learning.append(float(np.asarray(metrics[0]["learning"]).mean()))
     if learning[1] != 0.0 or min(learning[2:]) != 1.0:
         raise RuntimeError(f"unexpected warm-up/learning pattern over rounds: {learning}")
     phys, learn = times[1], float(np.mean(times[2:]))

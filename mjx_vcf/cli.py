@@ -214,18 +214,19 @@ def _load_run(run_dir: str) -> TrainConfig:
 
 
 def _restore(run_dir: str, check: Callable[[Any], None] | None = None):
-    """(config, program, states, progress, jax) of a run's newest checkpoint; ``check(program)``
-    runs before anything is compiled or restored (argument checks that need the env)."""
+    """(config, program, states, progress, jax) of a run's newest checkpoint (``states``: the
+    run's own, not the program's tuple of one); ``check(program)`` runs before anything is
+    compiled or restored (argument checks that need the env)."""
     import jax
 
     from mjx_vcf import checkpoint
-    from mjx_vcf.train import Program
+    from mjx_vcf.program import Program
 
     config = _load_run(run_dir)
-    program = Program(config)
+    program = Program((config,))
     if check is not None:
         check(program)
-    states, progress = program.init_states(program.seed_keys())
+    (states,), progress = program.init_states(program.seed_keys())
     try:
         step, tree, meta = checkpoint.restore_latest(
             run_dir, checkpoint.abstract({"states": states, "progress": progress})
@@ -242,7 +243,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     keys = jax.numpy.stack(
         [jax.random.fold_in(jax.random.PRNGKey(s + 7_777_777), args.seed_offset) for s in config.seeds]
     )
-    success, returns = program.evaluate(states, keys, args.episodes)
+    ((success, returns),) = program.evaluate((states,), (keys,), args.episodes)
     out = {
         "run_dir": args.run_dir,
         "env_steps_per_seed": int(progress.env_steps),
@@ -279,7 +280,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     if seed_index is None:
         raise UserError(f"--seed {args.seed} not among the run's seeds {list(config.seeds)}")
     info = render_policy_episode(
-        program,
+        program.groups[0],
         states,
         seed_index,
         args.video,
@@ -390,8 +391,8 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as e:
         # A diverged run (non-finite values) is no bug either: one line, status 3. Only a run that
         # imported the trainer can raise it, so --help and config errors stay free of JAX imports.
-        train = sys.modules.get("mjx_vcf.train")
-        if train is None or not isinstance(e, train.TrainingDiverged):
+        health = sys.modules.get("mjx_vcf.health")
+        if health is None or not isinstance(e, health.TrainingDiverged):
             raise
         print(f"{PREFIX}training diverged: {e}", file=sys.stderr)
         return 3

@@ -25,7 +25,7 @@ comma-separated list of ``NAME@N``:
 
 Zero cost when unset: :meth:`FaultPlan.inject` returns its input unchanged at trace time for a
 source with no fault, so a normal run compiles exactly the program it would without this module.
-Device faults are read once, when :class:`~mjx_vcf.train.Program` is built (a static flag of the
+Device faults are read once, when :class:`~mjx_vcf.program.Program` is built (a static flag of the
 compiled program); kill faults are read at every checkpoint save.
 """
 

@@ -605,7 +605,7 @@ def make_packs(cells: Sequence[Cell], statuses: Mapping[int, CellStatus]) -> lis
     """Group ``cells`` into packs that can share one Program (train.pack_key: same env, physics,
     env count and schedule), in grid order. Cells that need the host VLM channel, and cells whose
     last attempt failed (a deterministic failure must only block itself), run alone."""
-    from mjx_vcf.train import pack_key
+    from mjx_vcf.packing import pack_key
 
     packs: dict[str, list[Cell]] = {}
     alone: list[list[Cell]] = []

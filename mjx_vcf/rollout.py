@@ -52,7 +52,7 @@ def save_video(frames: list[np.ndarray], path: str, fps: int = 25) -> str:
 
 
 def render_policy_episode(
-    program: Any,
+    group: Any,
     states: Any,
     seed_index: int,
     path: str,
@@ -60,15 +60,16 @@ def render_policy_episode(
     camera: str = "table",
     size: int = 320,
 ) -> dict[str, Any]:
-    """Roll the deterministic policy of one seed for one episode and write every frame."""
-    env = program.env
+    """Roll the deterministic policy of one seed for one episode and write every frame (``group``:
+    the run's :class:`~mjx_vcf.group.Group`, ``states`` its seed-stacked states)."""
+    env = group.env
     seed_state = take(states, seed_index)
     step = jax.jit(env.step)
 
     @jax.jit
     def act(s, obs):
-        x = program._inputs(s, obs["observation"], obs["desired_goal"])
-        return sac.policy_action(program.nets, s.sac.actor_params, x, None)
+        x = group.inputs(s, obs["observation"], obs["desired_goal"])
+        return sac.policy_action(group.nets, s.sac.actor_params, x, None)
 
     state = jax.jit(env.reset)(jax.random.PRNGKey(episode_seed))
     renderer = Renderer(env, size, size)

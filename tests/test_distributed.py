@@ -82,7 +82,7 @@ def test_devices_config_and_mesh_errors_are_clear():
 
     from mjx_vcf.config import ConfigError, TrainConfig
     from mjx_vcf.distributed import make_mesh
-    from mjx_vcf.train import Program
+    from mjx_vcf.program import Program
 
     with pytest.raises(ConfigError, match="devices must be None"):
         TrainConfig.for_method("her", devices=-2).validate()
@@ -95,7 +95,7 @@ def test_devices_config_and_mesh_errors_are_clear():
         "her", env="FetchReach", backend="mujoco", localizer="vlm", **{"vlm.provider": "geometric"}
     )
     with pytest.raises(ConfigError, match="host VLM channel does not run on a device mesh"):
-        Program(cfg, make_mesh(1))
+        Program((cfg,), make_mesh(1))
 
 
 # -- in a 4-device subprocess ------------------------------------------------------------------------------
@@ -187,7 +187,7 @@ def _train_check(out_dir: str) -> dict[str, Any]:
 
     # Checkpoints restored unsharded (their format does not depend on the device count).
     program = trainers["single"].program
-    states, progress = program.init_states(program.seed_keys())
+    (states,), progress = program.init_states(program.seed_keys())
     abstract = checkpoint.abstract({"states": states, "progress": progress})
 
     def learners(run: str, step: int | None = None) -> Any:
@@ -212,8 +212,8 @@ def _train_check(out_dir: str) -> dict[str, Any]:
     final = {name: learners(name) for name in ("single", "sharded_3", "resumed_2")}
     return {
         "dirs": {name: cfg.out_dir for name, cfg in runs.items()},
-        "devices": {name: t.program.layout.n_devices for name, t in trainers.items()},
-        "padded_seeds": {name: t.program.layout.size for name, t in trainers.items()},
+        "devices": {name: t.program.groups[0].layout.n_devices for name, t in trainers.items()},
+        "padded_seeds": {name: t.program.groups[0].layout.size for name, t in trainers.items()},
         "checkpoint_seeds": {name: int(s.rng.shape[0]) for name, s in final.items()},
         "final_max_rel_diff": {name: max_rel(final["single"], s) for name, s in final.items()},
         # Same per-device shapes (one seed per device): the dummy seed changes nothing, to the bit.

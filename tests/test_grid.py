@@ -301,7 +301,7 @@ def test_report_rebuilds_everything_from_stored_numbers(tiny_grid, tmp_path, mon
     def refuse(*args, **kwargs):
         raise AssertionError("the report must not build a training program")
 
-    monkeypatch.setattr("mjx_vcf.train.Program.__init__", refuse)
+    monkeypatch.setattr("mjx_vcf.program.Program.__init__", refuse)
     assert main(["report", copy]) == 0
     for name in ("RESULTS.md", "cells.csv", "summary.json", "fig1.png", "fig1.pdf", "learning_curves.png"):
         assert os.path.exists(os.path.join(copy, name)), name

@@ -423,7 +423,8 @@ def test_packed_checkpoints_are_single_run_checkpoints(tiny_run, tmp_path):
 
 
 def test_unpackable_runs_are_refused_clearly(tmp_path):
-    from mjx_vcf.train import Program, Trainer
+    from mjx_vcf.program import Program
+    from mjx_vcf.train import Trainer
 
     a = tiny_config(str(tmp_path / "a"))
     with pytest.raises(ConfigError, match="differ in num_envs"):
@@ -436,17 +437,17 @@ def test_resumed_states_lower_to_the_fresh_program(tiny_run):
     """A resumed run must hit the compiled program (and the persistent compilation cache) of a fresh
     one: restored arrays and fresh states lower to the same training program."""
     from mjx_vcf import checkpoint
-    from mjx_vcf.train import Program, committed
+    from mjx_vcf.program import Program, committed
 
     run_dir, _ = tiny_run
     with open(os.path.join(run_dir, "config.json")) as f:
-        program = Program(TrainConfig.from_dict(json.load(f)))
-    states, progress = committed(program.init_states(program.seed_keys()))
+        program = Program((TrainConfig.from_dict(json.load(f)),))
+    (states,), progress = committed(program.init_states(program.seed_keys()))
     _, tree, _ = checkpoint.restore_latest(
         run_dir, checkpoint.abstract({"states": states, "progress": progress})
     )
-    fresh = program.run_rounds.lower(states, progress, 1).as_text()
-    resumed = program.run_rounds.lower(tree["states"], tree["progress"], 1).as_text()
+    fresh = program.run_rounds.lower((states,), progress, 1).as_text()
+    resumed = program.run_rounds.lower((tree["states"],), tree["progress"], 1).as_text()
     assert fresh == resumed
 
 

@@ -84,19 +84,19 @@ def test_warp_backend_config_errors():
 
 def test_a_physics_overflow_stops_training_before_saving():
     """The trainer's health check refuses a round whose warp physics overflowed."""
-    from mjx_vcf.train import TrainingDiverged, _check_health
+    from mjx_vcf.health import TrainingDiverged, check_health
 
     clean = {
         k: np.full((1, 2), -1) for k in ("observation", "reward", "critic_loss", "actor_loss", "alpha_loss")
     }
-    _check_health({**clean, "physics_overflow": np.zeros((1, 2))}, (1, 2), "kept")
+    check_health({**clean, "physics_overflow": np.zeros((1, 2))}, (1, 2), "kept")
     with pytest.raises(TrainingDiverged, match="overflowed its shared contact"):
-        _check_health({**clean, "physics_overflow": np.array([[0, 3]])}, (1, 2), "kept")
+        check_health({**clean, "physics_overflow": np.array([[0, 3]])}, (1, 2), "kept")
 
 
 def test_max_worlds_covers_every_batch_of_a_program():
     from mjx_vcf.config import TrainConfig
-    from mjx_vcf.train import max_worlds
+    from mjx_vcf.packing import max_worlds
 
     c = TrainConfig.for_method("oracle-cf", num_envs=8, eval_episodes=20, seeds=(1, 2, 3))
     assert max_worlds((c,)) == 3 * max(8, 20, 2 * c.cf.forks_per_round * c.cf.candidates)

@@ -295,7 +295,7 @@ def train_through_faulty_api(
             else:
                 os.environ[k] = v
     p = trainer.program
-    states, progress = p.init_states(p.seed_keys())
+    (states,), progress = p.init_states(p.seed_keys())
     _, tree, _ = checkpoint.restore_latest(
         run_dir, checkpoint.abstract({"states": states, "progress": progress})
     )

@@ -46,10 +46,10 @@ def _checkpoint_dir(run_dir: Path) -> Path:
 
 
 def _abstract(config):
-    from mjx_vcf.train import Program
+    from mjx_vcf.program import Program
 
-    program = Program(config)
-    states, progress = program.init_states(program.seed_keys())
+    program = Program((config,))
+    (states,), progress = program.init_states(program.seed_keys())
     return checkpoint.abstract({"states": states, "progress": progress})
 
 

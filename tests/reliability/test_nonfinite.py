@@ -54,18 +54,18 @@ def test_no_fault_compiles_the_same_program():
 
 
 def test_health_report_names_the_earliest_and_most_upstream_source():
-    from mjx_vcf.train import TrainingDiverged, _check_health
+    from mjx_vcf.health import TrainingDiverged, check_health
 
     none = np.full((2, 2), -1)
     health = {k: none for k in ("observation", "reward", "critic_loss", "actor_loss", "alpha_loss")}
-    _check_health({**health, "td_rejected": none}, (1, 2), "kept")  # all clean: no error
+    check_health({**health, "td_rejected": none}, (1, 2), "kept")  # all clean: no error
     bad = {
         **health,
         "critic_loss": np.array([[-1, -1], [350, -1]]),
         "reward": np.array([[-1, -1], [350, 350]]),
     }
     with pytest.raises(TrainingDiverged) as e:
-        _check_health(bad, (1, 2), "the last good checkpoint (env step 200) is kept")
+        check_health(bad, (1, 2), "the last good checkpoint (env step 200) is kept")
     assert str(e.value).startswith(
         "non-finite reward at env step 350 (seeds 1, 2); also non-finite: critic_loss (step 350)"
     )
@@ -77,7 +77,8 @@ def test_health_report_names_the_earliest_and_most_upstream_source():
 
 @pytest.mark.parametrize(("fault", "source"), [("nan_reward@250", "reward"), ("inf_loss@250", "critic_loss")])
 def test_nonfinite_reward_or_loss_stops_at_its_step(fault, source, tmp_path, monkeypatch):
-    from mjx_vcf.train import Trainer, TrainingDiverged
+    from mjx_vcf.health import TrainingDiverged
+    from mjx_vcf.train import Trainer
 
     monkeypatch.setenv("MJX_VCF_FAULT", fault)
     monkeypatch.chdir(tmp_path)  # NaN physics makes MuJoCo write MUJOCO_LOG.TXT into the cwd
