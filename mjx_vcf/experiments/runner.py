@@ -50,8 +50,9 @@ from mjx_vcf.experiments.layout import (
 from mjx_vcf.experiments.report import build_report
 from mjx_vcf.experiments.spec import GridSpec
 from mjx_vcf.experiments.workers import LAUNCH_CUTOFF, run_parallel
+from mjx_vcf.packing import pack_key
 from mjx_vcf.runlog import clear_logs, format_seconds, write_json_atomic, write_text_atomic
-from mjx_vcf.train import Trainer, pack_key
+from mjx_vcf.train import Trainer
 
 
 def has_complete_checkpoint(run_dir: str) -> bool:
@@ -86,7 +87,7 @@ def run_cell(cell: Cell, out_dir: str, *, quiet: bool = False) -> dict[str, Any]
 
 
 def make_packs(cells: Sequence[Cell], statuses: Mapping[int, CellStatus]) -> list[list[Cell]]:
-    """Group ``cells`` into packs that can share one Program (train.pack_key: same env, physics,
+    """Group ``cells`` into packs that can share one Program (packing.pack_key: same env, physics,
     env count and schedule), in grid order. Cells that need the host VLM channel, and cells whose
     last attempt failed (a deterministic failure must only block itself), run alone."""
     packs: dict[str, list[Cell]] = {}
