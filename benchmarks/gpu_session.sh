@@ -90,6 +90,12 @@ for part in ${1//,/ }; do
       job threads 60 240 python3 benchmarks/thread_bench.py --tasks "${THREAD_TASKS:-FetchPush}" \
         --collisions "${THREAD_COLLISIONS:-trimmed}" --batches "${THREAD_BATCHES:-64,1536}" \
         --threads "${THREAD_COUNTS:-1,4,16}" --steps 3 --out "$OUT/threads" ;;
+    learner)  # the learner step's breakdown: Group.updates against the bare SAC update (3 seeds vmapped)
+      job learner 120 240 python3 benchmarks/learner_bench.py --env FetchPush --num-envs "$n" \
+        --methods "${LEARNER_METHODS:-her,her+per}" --backend mjx --out "$OUT" ;;
+    startup)  # start-up to the first training chunk: empty compilation cache, then warm (and a resume)
+      job startup 150 420 python3 benchmarks/startup_bench.py --env FetchPush --backend mjx --num-envs "$n" \
+        --out "$OUT" ;;
     *) echo "[session] unknown part $part" ;;
   esac
 done

@@ -17,6 +17,7 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+from mjx_vcf import compile_cache
 from mjx_vcf.config import TrainConfig, apply_overrides
 from mjx_vcf.errors import PREFIX, ConfigError, OneLineParser, UserError, check_output_dir, parse_set
 from mjx_vcf.runlog import clear_logs, write_text_atomic
@@ -126,7 +127,7 @@ def _claim_run_dir(run_dir: str, overwrite: bool) -> None:
     shutil.rmtree(os.path.join(run_dir, checkpoint.CHECKPOINT_DIR), ignore_errors=True)
 
 
-def _say_platform(trainer: Any) -> None:
+def _say_platform(trainer: Any, cache: str | None) -> None:
     """One stdout line before a run compiles: the JAX platform and physics backend it got. A GPU host
     whose pip installed CPU-only JAX would otherwise train on its CPU without a word."""
     import jax  # only once a run is built: the CLI's error paths stay JAX-free
@@ -134,20 +135,22 @@ def _say_platform(trainer: Any) -> None:
     platform, devices = jax.default_backend(), jax.devices()
     line = (
         f"[train] JAX platform {platform} ({len(devices)} x {devices[0].device_kind}), "
-        f"physics backend {trainer.program.env.config.backend}"
+        f"physics backend {trainer.program.env.config.backend}, compilation cache {cache or 'off'}"
     )
     if platform == "cpu" and os.path.exists("/proc/driver/nvidia/version"):
         line += '; this host has an NVIDIA driver but JAX is CPU-only: pip install -e ".[cuda]"'
     print(line, flush=True)
 
 
-def _trainer(config: TrainConfig, run_dir: str) -> Any:
+def _trainer(config: TrainConfig, run_dir: str, args: argparse.Namespace) -> Any:
     """The run's Trainer. JAX is first imported here, after the config and the run directory have
-    passed their checks, so that a user error never waits for it."""
+    passed their checks, so that a user error never waits for it; the persistent compilation cache
+    is on before anything compiles."""
     from mjx_vcf.train import Trainer
 
+    cache = compile_cache.enable(args.compile_cache)
     trainer = Trainer(config, run_dir)
-    _say_platform(trainer)
+    _say_platform(trainer, cache)
     return trainer
 
 
@@ -162,14 +165,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         config = _resume_config(args, stored)
         if config.total_steps != stored.total_steps:  # the extended horizon is the run's from now on
             write_text_atomic(path, dataclasses.replace(stored, total_steps=config.total_steps).to_json())
-        trainer = _trainer(config, run_dir)
+        trainer = _trainer(config, run_dir, args)
         args.run_dir = run_dir  # for main's Ctrl-C line
         summary = trainer.run(resume=True)
     else:
         config = _train_config(args)
         _claim_run_dir(config.out_dir, args.overwrite)
         args.run_dir = config.out_dir
-        summary = _trainer(config, config.out_dir).run(resume=False)
+        summary = _trainer(config, config.out_dir, args).run(resume=False)
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -199,7 +202,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         flush=True,
     )
     args.run_dir = config.out_dir
-    summary = _trainer(config, config.out_dir).run(resume=False)
+    summary = _trainer(config, config.out_dir, args).run(resume=False)
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -313,6 +316,15 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_compile_cache(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--compile-cache",
+        metavar="DIR",
+        help="persistent XLA compilation cache: a restarted or resumed run loads its compiled programs "
+        "(default $MJX_VCF_COMPILE_CACHE or ~/.cache/mjx-vcf/xla; 'none' turns it off)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     from mjx_vcf.config import METHODS
 
@@ -330,6 +342,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", help="run directory (default runs/demo)")
     d.add_argument("--backend", help="auto | mjx | warp | mujoco")
     d.add_argument("--overwrite", action="store_true", help="replace a run already in the directory")
+    _add_compile_cache(d)
     d.set_defaults(func=cmd_demo)
 
     t = sub.add_parser("train", help="train one (env, method) on all its seeds in one program")
@@ -362,6 +375,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--set", action="append", metavar="KEY=VALUE", help="override any config field, e.g. sac.gamma=0.95"
     )
     t.add_argument("--no-progress", action="store_true", dest="no_progress")
+    _add_compile_cache(t)
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("eval", help="re-evaluate a run's newest checkpoint")

@@ -230,6 +230,22 @@ def _is_numeric(value: Any) -> bool:
         return False
 
 
+def process_started() -> float:
+    """``time.time()`` at which this process started (Linux: from /proc, exact to a clock tick;
+    elsewhere: when this module was first imported, which for the CLI is within a second of it)."""
+    try:
+        with open("/proc/self/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()  # after the command name, which may hold spaces
+        with open("/proc/stat") as f:
+            boot = next(float(line.split()[1]) for line in f if line.startswith("btime "))
+        return boot + float(fields[19]) / os.sysconf("SC_CLK_TCK")  # field 22: starttime, in ticks
+    except (OSError, ValueError, IndexError, StopIteration):
+        return _IMPORTED
+
+
+_IMPORTED = time.time()
+
+
 def format_seconds(seconds: float) -> str:
     if not math.isfinite(seconds):
         return "?"

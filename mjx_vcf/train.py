@@ -24,7 +24,14 @@ from mjx_vcf import checkpoint, distributed
 from mjx_vcf.config import ConfigError, TrainConfig
 from mjx_vcf.health import check_finite, check_health
 from mjx_vcf.program import Program, Progress, committed
-from mjx_vcf.runlog import RunLogger, plot_learning_curve, read_evals, write_json_atomic, write_text_atomic
+from mjx_vcf.runlog import (
+    RunLogger,
+    plot_learning_curve,
+    process_started,
+    read_evals,
+    write_json_atomic,
+    write_text_atomic,
+)
 from mjx_vcf.vlm_channel import HostVLMChannel
 
 
@@ -149,6 +156,9 @@ class Trainer:
         # Compiled ahead of time per chunk length, so chunk times (and SPS) never include compiling.
         self._executables: dict[int, Any] = {}
         self.compile_s = 0.0
+        self.startup_s: float | None = None
+        """Seconds from process start to this process's first training chunk (imports, env build,
+        restore, the first evaluation and both compiles, or their cache loads)."""
         self._last_saved: int | None = None
         self._save_s: float | None = None
         self.stopped_at_deadline = False
@@ -334,6 +344,10 @@ class Trainer:
         n = min(self.rounds_per_eval, self.total_rounds - int(progress.rounds))
         run = self._executable(n, states, progress, logs)
         t0 = time.time()
+        if self.startup_s is None:
+            self.startup_s = t0 - process_started()
+            for log in logs:
+                log.write("event", int(progress.env_steps), event="training", startup_s=self.startup_s)
         states, progress, metrics = run(states, progress)
         metrics = list(metrics)
         vlm_out = metrics[0].pop("vlm_out", None)
@@ -460,6 +474,7 @@ class Trainer:
                 else _last_logged_success(d),
                 "wall_s": wall,
                 "compile_s": self.compile_s,
+                "startup_s": self.startup_s,
                 "backend": p.env.config.backend,
                 "device": str(jax.devices()[0]),
                 "devices": p.groups[0].layout.n_devices,

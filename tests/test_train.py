@@ -297,6 +297,15 @@ def test_tiny_training_runs_with_finite_losses(tiny_run):
     for name in ("config.json", "eval.csv", "learning_curve.png", "summary.json"):
         assert os.path.exists(os.path.join(run_dir, name)), name
     assert [r[0] for r in _eval_rows(run_dir)] == [0, 200, 400, 600]
+    # Start-up (process start to the first training chunk) is logged once per attempt, after the
+    # compile it includes, and summarised.
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        events = [r for r in map(json.loads, f) if r["kind"] == "event"]
+    names = [e["event"] for e in events]
+    assert names.count("training") == 1 and names.index("compiled") < names.index("training")
+    startup = events[names.index("training")]["startup_s"]
+    assert startup >= events[names.index("compiled")]["compile_s"] > 0
+    assert summary["startup_s"] == startup
 
 
 def test_checkpoint_resume_reproduces_the_uninterrupted_run(tiny_run, tmp_path):

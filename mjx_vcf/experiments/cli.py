@@ -13,6 +13,7 @@ import os
 import time
 from typing import Any
 
+from mjx_vcf import compile_cache
 from mjx_vcf.errors import UserError, check_output_dir, parse_set
 from mjx_vcf.experiments.report import build_report
 from mjx_vcf.experiments.spec import load_spec
@@ -26,11 +27,6 @@ def cmd_grid(args: argparse.Namespace) -> int:
         "cassette_dir": args.vlm_cassette_dir,
     }
     spec = load_spec(args.spec, vlm=vlm, overrides=parse_set(args.set or []))
-    if args.compile_cache:
-        import jax
-
-        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     out_dir = args.out or os.path.join("results", spec.name)
     check_output_dir(out_dir, "--out")
     if args.jobs < 1:
@@ -42,7 +38,7 @@ def cmd_grid(args: argparse.Namespace) -> int:
         ("--vlm-model", args.vlm_model),
         ("--vlm-base-url", args.vlm_base_url),
         ("--vlm-cassette-dir", args.vlm_cassette_dir),
-        ("--compile-cache", args.compile_cache or _active_compile_cache()),
+        ("--compile-cache", compile_cache.enable(args.compile_cache) or "none"),
     ):
         if value:
             worker_args += [flag, value]
@@ -70,13 +66,6 @@ def cmd_grid(args: argparse.Namespace) -> int:
         pack=args.pack,
         deadline=deadline,
     )
-
-
-def _active_compile_cache() -> str | None:
-    """The persistent compilation cache this process uses, if any (workers share it)."""
-    import jax
-
-    return jax.config.jax_compilation_cache_dir or os.environ.get("JAX_COMPILATION_CACHE_DIR") or None
 
 
 def _add_grid(subparsers: Any) -> None:
@@ -118,7 +107,11 @@ def _add_grid(subparsers: Any) -> None:
         help="train each env's cells as one packed program (physics compiled once, stepped as one batch; "
         "same numbers as cell-by-cell)",
     )
-    g.add_argument("--compile-cache", metavar="DIR", help="persistent XLA compilation cache directory")
+    g.add_argument(
+        "--compile-cache",
+        metavar="DIR",
+        help="persistent XLA compilation cache, shared by the workers (default as for train; 'none': off)",
+    )
     g.add_argument("--quiet", action="store_true", help="no per-chunk trainer progress lines")
     g.add_argument("--no-report", action="store_true", help="skip the report at the end")
     g.set_defaults(func=cmd_grid)
