@@ -120,12 +120,13 @@ def bench_method(args: argparse.Namespace, method: str) -> dict[str, Any]:
         return jax.lax.scan(body, sac_states, keys)
 
     row: dict[str, Any] = {"method": method, "updates_per_vector_step": n_updates, "seeds": g.n_seeds}
-    for name, fn, arg in (
-        ("updates", updates, states),
-        ("draw", draws, states),
-        ("sac", sac_updates, states.sac),
+    for name, fn, arg, chained in (
+        ("updates", updates, states, True),
+        ("sequential", sequential, states, True),
+        ("draw", draws, states, False),
+        ("sac", sac_updates, states.sac, True),
     ):
-        compile_s, call_s = timed(fn, arg, repeats=args.repeats)
+        compile_s, call_s = timed(fn, arg, args.repeats, chained)
         row[f"{name}_us_per_update"] = 1e6 * call_s / n_updates
         row[f"{name}_compile_s"] = compile_s
     if c.sampler.prioritized:
