@@ -10,7 +10,7 @@ one or several groups (a pack) and calls these; everything here is vmapped over 
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +21,21 @@ from mjx_vcf.config import TrainConfig
 from mjx_vcf.health import first_nonfinite
 from mjx_vcf.replay import buffer, her, sampling
 from mjx_vcf.vlm_channel import select_for_host
+
+DRAW_CHUNK = 128
+"""Updates whose batches are drawn together when the sampler keeps no priorities (``Group.updates``):
+large enough to batch the gathers, small enough that the drawn batches (chunk x seeds x 256 rows of
+inputs) stay tens of MB at any env count."""
+
+
+class Drawn(NamedTuple):
+    """One update's sampled batch and the key its SAC update uses."""
+
+    ep: jax.Array  # [B] episode slots
+    t: jax.Array  # [B] steps
+    batch: sac.Batch
+    relabelled: jax.Array  # [B] bool, HER replaced the goal
+    sac_key: jax.Array
 
 
 @struct.dataclass
@@ -124,7 +139,8 @@ class Group:
         return jax.vmap(one)(states, obs)
 
     # -- learning -------------------------------------------------------------------------------
-    def _update_one(self, s: SeedState, key: jax.Array, env_steps: jax.Array) -> tuple[SeedState, dict]:
+    def _draw(self, s: SeedState, key: jax.Array, env_steps: jax.Array) -> Drawn:
+        """One update's batch: sample transitions, relabel their goals (HER), build the inputs."""
         c = self.config
         k_sample, k_her, k_sac = jax.random.split(key, 3)
         ep, t, weight = sampling.sample(s.replay, k_sample, c.sac.batch_size, env_steps, c.sampler)
@@ -136,25 +152,63 @@ class Group:
             next_x=self.inputs(s, tb.next_obs, tb.goal),
             weight=self.faults.inject("loss", weight, env_steps),
         )
-        new_sac, metrics, td_abs = sac.update(self.nets, s.sac, batch, k_sac, c.sac)
+        return Drawn(ep, t, batch, tb.relabelled, k_sac)
+
+    def _learn(self, s: SeedState, drawn: Drawn, env_steps: jax.Array) -> tuple[SeedState, dict]:
+        """One SAC update on a drawn batch, then the sampled transitions' new priorities."""
+        c = self.config
+        new_sac, metrics, td_abs = sac.update(self.nets, s.sac, drawn.batch, drawn.sac_key, c.sac)
         td_abs = self.faults.inject("priority", td_abs, env_steps)
-        replay = sampling.update(s.replay, ep, t, td_abs, c.sampler)  # unusable |TD|: insertion priority
+        replay = sampling.update(
+            s.replay, drawn.ep, drawn.t, td_abs, c.sampler
+        )  # unusable |TD|: insertion priority
         metrics = {
             **metrics,
-            "reward_mean": jnp.mean(batch.reward),
-            "relabelled": jnp.mean(tb.relabelled),
+            "reward_mean": jnp.mean(drawn.batch.reward),
+            "relabelled": jnp.mean(drawn.relabelled),
             "td_rejected": sampling.rejected_td(td_abs, c.sampler).astype(jnp.float32),
         }
         return s.replace(sac=new_sac, replay=replay), metrics
 
+    def _update_one(self, s: SeedState, key: jax.Array, env_steps: jax.Array) -> tuple[SeedState, dict]:
+        return self._learn(s, self._draw(s, key, env_steps), env_steps)
+
     def updates(self, states: SeedState, key: jax.Array, env_steps: jax.Array) -> tuple[SeedState, dict]:
-        """``updates_per_step`` sequential updates of every seed."""
+        """``updates_per_step`` sequential updates of every seed.
+
+        Without priorities nothing an update reads from the replay changes between updates, so
+        every update's batch is drawn up front, ``DRAW_CHUNK`` updates at a time: one batched
+        sample/gather/relabel per chunk instead of a small one per update, the same keys and so
+        the same batches. With priorities each update samples from the tree its predecessor
+        updated, so it draws its own."""
         keys = self.layout.split(key, self.updates_per_step)  # [updates, seeds, 2]
+        learn = jax.vmap(self._learn, in_axes=(0, 0, None))
+        if self.config.sampler.prioritized:
 
-        def body(st, k):
-            return jax.vmap(self._update_one, in_axes=(0, 0, None))(st, k, env_steps)
+            def body(st, k):
+                return jax.vmap(self._update_one, in_axes=(0, 0, None))(st, k, env_steps)
 
-        states, metrics = jax.lax.scan(body, states, keys)
+            states, metrics = jax.lax.scan(body, states, keys)
+        else:
+            draw = jax.vmap(jax.vmap(self._draw, in_axes=(0, 0, None)), in_axes=(None, 0, None))
+
+            def one(sac_states, drawn):  # only the SAC state changes: the carry holds nothing else
+                new, metrics = learn(states.replace(sac=sac_states), drawn, env_steps)
+                return new.sac, metrics
+
+            def chunk(sac_states, k):  # k: [chunk, seeds, 2]
+                return jax.lax.scan(one, sac_states, draw(states, k, env_steps))
+
+            n = self.updates_per_step
+            size = min(n, DRAW_CHUNK)
+            whole, rest = divmod(n, size)
+            head = keys[: whole * size].reshape(whole, size, *keys.shape[1:])
+            sac_states, metrics = jax.lax.scan(chunk, states.sac, head)
+            metrics = jax.tree.map(lambda m: m.reshape(whole * size, *m.shape[2:]), metrics)
+            if rest:
+                sac_states, tail = chunk(sac_states, keys[whole * size :])
+                metrics = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), metrics, tail)
+            states = states.replace(sac=sac_states)
         return states, {
             k: (jnp.sum if k == "td_rejected" else jnp.mean)(m, axis=0) for k, m in metrics.items()
         }
