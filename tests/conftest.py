@@ -11,7 +11,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import jax
 import pytest
 
-_CACHE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".jax_cache")
+# One cache directory per pytest-xdist worker: two processes writing one entry at once could leave
+# a torn file for the other to read.
+_CACHE = os.path.join(
+    os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+    ".jax_cache",
+    os.environ.get("PYTEST_XDIST_WORKER", "main"),
+)
 os.makedirs(_CACHE, exist_ok=True)
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
@@ -32,3 +38,9 @@ def make_env():
         return cache[key]
 
     return _make
+
+
+def pytest_xdist_auto_num_workers(config) -> int:
+    """Workers for ``-n auto``: one per usable core, at most 4 (each worker holds its own JAX and
+    compiled programs, a few GB at most; past 4 the longest file bounds the suite anyway)."""
+    return max(1, min(len(os.sched_getaffinity(0)), 4))

@@ -361,6 +361,18 @@ def test_grid_spec_errors_are_clear(tmp_path, capsys):
         spec_mod.spec_from_dict({**TINY, "overrides": {"total_steps": 5}})
     with pytest.raises(ConfigError, match="sac.gama"):
         cells_mod.plan(spec_mod.spec_from_dict({**TINY, "overrides": {"sac.gama": 0.9}}))
+    # Every problem of a spec in one error, as the trainer's config reports them.
+    with pytest.raises(ConfigError) as many:
+        spec_mod.spec_from_dict(
+            {**TINY, "metods": 1, "envs": ["FetchFoo"], "seeds": [1.5], "total_steps": "lots"}
+        )
+    for part in (
+        "unknown grid key(s) metods",
+        "envs: unknown FetchFoo",
+        "seeds: expected",
+        "total_steps: expected",
+    ):
+        assert part in str(many.value), part
     spec = spec_mod.spec_from_dict(
         {
             **TINY,

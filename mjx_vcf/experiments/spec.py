@@ -10,12 +10,14 @@ from __future__ import annotations
 import dataclasses
 import os
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import yaml
 
-from mjx_vcf.errors import ConfigError, UserError
+from envs.tasks import TASKS
+from mjx_vcf.config import METHODS
+from mjx_vcf.errors import ConfigError, UserError, raise_problems
 
 _SPEC_KEYS = {
     "name": "grid name (default: the YAML file's stem)",
@@ -111,6 +113,18 @@ def _str_list(value: Any, name: str) -> tuple[str, ...]:
     return tuple(value)
 
 
+def _seeds(value: Any) -> tuple[int, ...]:
+    if isinstance(value, str):
+        value = [s for s in value.replace(" ", "").split(",") if s]
+    # Strictly integers: int() would turn 1.7 into 1 and true into 1, silently training other seeds.
+    if not isinstance(value, (list, tuple)) or not all(
+        (isinstance(x, int) and not isinstance(x, bool)) or (isinstance(x, str) and re.fullmatch(r"-?\d+", x))
+        for x in value
+    ):
+        raise ConfigError(f"seeds: expected a list of integers, got {value!r}")
+    return tuple(int(x) for x in value)
+
+
 def _mapping(value: Any, name: str) -> dict[str, Any]:
     if value is None:
         return {}
@@ -126,79 +140,87 @@ def spec_from_dict(
     vlm: Mapping[str, Any] | None = None,
     overrides: Mapping[str, Any] | None = None,
 ) -> GridSpec:
-    """Validate a grid spec; ``vlm`` / ``overrides`` (from the command line) win over the file's."""
-    # Imported here: both load JAX, and this module is on the JAX-free paths (report, --help).
-    from envs.tasks import TASKS
-    from mjx_vcf.config import METHODS
+    """Validate a grid spec; ``vlm`` / ``overrides`` (from the command line) win over the file's.
 
+    Like the trainer's config, it names every problem it finds in one ConfigError (checks that
+    depend on an unusable key are skipped), so a spec is fixed in one edit, not one per run."""
     if not isinstance(data, Mapping):
         raise ConfigError(f"{source or 'grid spec'}: expected a YAML mapping at the top level")
+    problems: list[str] = []
+
+    def checked(parse: Callable[..., Any], *args: Any, fallback: Any) -> Any:
+        try:
+            return parse(*args)
+        except ConfigError as e:
+            problems.append(str(e))
+            return fallback
+
     unknown = sorted(set(data) - set(_SPEC_KEYS))
     if unknown:
-        raise ConfigError(f"unknown grid key(s) {', '.join(unknown)}; valid: {', '.join(_SPEC_KEYS)}")
+        problems.append(f"unknown grid key(s) {', '.join(unknown)}; valid: {', '.join(_SPEC_KEYS)}")
     stem = os.path.splitext(os.path.basename(source))[0] if source else "grid"
-    envs = _str_list(data.get("envs"), "envs")
-    methods = _str_list(data.get("methods"), "methods")
-    bad_envs = [e for e in envs if e not in TASKS]
+    envs = checked(_str_list, data.get("envs"), "envs", fallback=None)
+    methods = checked(_str_list, data.get("methods"), "methods", fallback=None)
+    bad_envs = [e for e in envs or () if e not in TASKS]
     if bad_envs:
-        raise ConfigError(f"envs: unknown {', '.join(bad_envs)}; valid: {', '.join(TASKS)}")
-    bad_methods = [m for m in methods if m not in METHODS]
+        problems.append(f"envs: unknown {', '.join(bad_envs)}; valid: {', '.join(TASKS)}")
+    bad_methods = [m for m in methods or () if m not in METHODS]
     if bad_methods:
-        raise ConfigError(f"methods: unknown {', '.join(bad_methods)}; valid: {', '.join(METHODS)}")
-    seeds = data.get("seeds", [42, 123, 999])
-    if isinstance(seeds, str):
-        seeds = [s for s in seeds.replace(" ", "").split(",") if s]
-    # Strictly integers: int() would turn 1.7 into 1 and true into 1, silently training other seeds.
-    if not isinstance(seeds, (list, tuple)) or not all(
-        (isinstance(x, int) and not isinstance(x, bool)) or (isinstance(x, str) and re.fullmatch(r"-?\d+", x))
-        for x in seeds
-    ):
-        raise ConfigError(f"seeds: expected a list of integers, got {seeds!r}")
-    seeds = tuple(int(x) for x in seeds)
+        problems.append(f"methods: unknown {', '.join(bad_methods)}; valid: {', '.join(METHODS)}")
+    seeds = checked(_seeds, data.get("seeds", [42, 123, 999]), fallback=())
     horizons: dict[str, dict[str, int]] = {}
-    for method, value in _mapping(data.get("horizons"), "horizons").items():
-        if method not in methods:
-            raise ConfigError(f"horizons: method {method!r} is not in this grid's methods")
+    for method, value in checked(_mapping, data.get("horizons"), "horizons", fallback={}).items():
+        if methods is not None and method not in methods:
+            problems.append(f"horizons: method {method!r} is not in this grid's methods")
+            continue
         per_env = value if isinstance(value, Mapping) else {"default": value}
         for env in per_env:
-            if env != "default" and env not in envs:
-                raise ConfigError(f"horizons.{method}: env {env!r} is not in this grid's envs")
-        horizons[method] = {env: parse_steps(v, f"horizons.{method}.{env}") for env, v in per_env.items()}
+            if env != "default" and envs is not None and env not in envs:
+                problems.append(f"horizons.{method}: env {env!r} is not in this grid's envs")
+        horizons[method] = {
+            env: checked(parse_steps, v, f"horizons.{method}.{env}", fallback=0) for env, v in per_env.items()
+        }
     method_overrides = {}
-    for method, value in _mapping(data.get("method_overrides"), "method_overrides").items():
-        if method not in methods:
-            raise ConfigError(f"method_overrides: method {method!r} is not in this grid's methods")
-        method_overrides[method] = flatten(_mapping(value, f"method_overrides.{method}"))
-    base = flatten(_mapping(data.get("overrides"), "overrides"))
+    for method, value in checked(
+        _mapping, data.get("method_overrides"), "method_overrides", fallback={}
+    ).items():
+        if methods is not None and method not in methods:
+            problems.append(f"method_overrides: method {method!r} is not in this grid's methods")
+        method_overrides[method] = flatten(
+            checked(_mapping, value, f"method_overrides.{method}", fallback={})
+        )
+    base = flatten(checked(_mapping, data.get("overrides"), "overrides", fallback={}))
     for key in ("num_envs", "backend"):
         if data.get(key) is not None:
             base[key] = data[key]
     for key in ("env", "method", "seeds", "total_steps", "out_dir"):
         if key in base or any(key in ov for ov in method_overrides.values()):
-            raise ConfigError(f"overrides: set {key!r} through the grid's own keys, not as an override")
+            problems.append(f"overrides: set {key!r} through the grid's own keys, not as an override")
     base.update(overrides or {})
-    vlm_settings = {k: v for k, v in _mapping(data.get("vlm"), "vlm").items()}
+    vlm_settings = dict(checked(_mapping, data.get("vlm"), "vlm", fallback={}))
     vlm_settings.update({k: v for k, v in (vlm or {}).items() if v is not None})
-    table1 = _mapping(data.get("table1"), "table1")
+    table1 = checked(_mapping, data.get("table1"), "table1", fallback={})
     unknown_t1 = sorted(set(table1) - {"probe_dirs", "contrast"})
     if unknown_t1:
-        raise ConfigError(f"table1: unknown key(s) {', '.join(unknown_t1)}; valid: probe_dirs, contrast")
+        problems.append(f"table1: unknown key(s) {', '.join(unknown_t1)}; valid: probe_dirs, contrast")
     contrast = table1.get("contrast")
     if contrast is not None and (not isinstance(contrast, list) or len(contrast) != 2):
-        raise ConfigError("table1.contrast: expected two row ids, e.g. [ACHIEVED_GOAL/anthropic:m, ...]")
+        problems.append("table1.contrast: expected two row ids, e.g. [ACHIEVED_GOAL/anthropic:m, ...]")
     reference = data.get("reference")
     if reference is None and source is not None:
         reference = os.path.join(os.path.dirname(source), "paper_reference.yaml")
     name = str(data.get("name") or stem)
     if name in (".", "..") or os.path.basename(name) != name or "\\" in name:
         # The name is a directory under results/: a path would write outside it (name: ../x).
-        raise ConfigError(f"name: {name!r} must be one plain directory name (no '/', '\\' or '..')")
+        problems.append(f"name: {name!r} must be one plain directory name (no '/', '\\' or '..')")
+    total_steps = checked(parse_steps, data.get("total_steps", 500_000), "total_steps", fallback=0)
+    raise_problems(problems)
     return GridSpec(
         name=name,
         envs=envs,
         methods=methods,
         seeds=seeds,
-        total_steps=parse_steps(data.get("total_steps", 500_000), "total_steps"),
+        total_steps=total_steps,
         horizons=horizons,
         overrides=base,
         method_overrides=method_overrides,
