@@ -44,3 +44,18 @@ def pytest_xdist_auto_num_workers(config) -> int:
     """Workers for ``-n auto``: one per usable core, at most 4 (each worker holds its own JAX and
     compiled programs, a few GB at most; past 4 the longest file bounds the suite anyway)."""
     return max(1, min(len(os.sched_getaffinity(0)), 4))
+
+
+SPREAD_MODULES = frozenset({"tests/test_envs.py"})
+"""Files whose tests xdist may spread over workers one by one: their fixtures are cheap to build
+twice, and their tests are long (one MJX compile per task), so keeping them on one worker would
+leave the other idle at the end."""
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Every other file is one xdist group (``--dist loadgroup``): its module and session fixtures,
+    e.g. the trained runs the equality tests share, are built once, on one worker."""
+    for item in items:
+        path = item.nodeid.split("::", 1)[0]
+        if path not in SPREAD_MODULES:
+            item.add_marker(pytest.mark.xdist_group(path))
