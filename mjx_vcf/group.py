@@ -182,7 +182,6 @@ class Group:
         the same batches. With priorities each update samples from the tree its predecessor
         updated, so it draws its own."""
         keys = self.layout.split(key, self.updates_per_step)  # [updates, seeds, 2]
-        learn = jax.vmap(self._learn, in_axes=(0, 0, None))
         if self.config.sampler.prioritized:
 
             def body(st, k):
@@ -191,6 +190,7 @@ class Group:
             states, metrics = jax.lax.scan(body, states, keys)
         else:
             draw = jax.vmap(jax.vmap(self._draw, in_axes=(0, 0, None)), in_axes=(None, 0, None))
+            learn = jax.vmap(self._learn, in_axes=(0, 0, None))
 
             def one(sac_states, drawn):  # only the SAC state changes: the carry holds nothing else
                 new, metrics = learn(states.replace(sac=sac_states), drawn, env_steps)

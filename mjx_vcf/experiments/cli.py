@@ -31,6 +31,9 @@ def cmd_grid(args: argparse.Namespace) -> int:
     check_output_dir(out_dir, "--out")
     if args.jobs < 1:
         raise UserError(f"--jobs must be >= 1, got {args.jobs}")
+    # The persistent compilation cache of this process, before anything compiles; the workers
+    # share it.
+    cache = compile_cache.enable(args.compile_cache)
     # What every parallel worker repeats (the cell selection and --out are added per worker).
     worker_args = [args.spec]
     for flag, value in (
@@ -38,7 +41,7 @@ def cmd_grid(args: argparse.Namespace) -> int:
         ("--vlm-model", args.vlm_model),
         ("--vlm-base-url", args.vlm_base_url),
         ("--vlm-cassette-dir", args.vlm_cassette_dir),
-        ("--compile-cache", compile_cache.enable(args.compile_cache) or "none"),
+        ("--compile-cache", cache or "none"),
     ):
         if value:
             worker_args += [flag, value]
