@@ -10,10 +10,13 @@ grep -qx '/.devpkgs/' .git/info/exclude || echo '/.devpkgs/' >> .git/info/exclud
 grep -qx '/.devcache/' .git/info/exclude || echo '/.devcache/' >> .git/info/exclude
 grep -qx '/.devruns/' .git/info/exclude || echo '/.devruns/' >> .git/info/exclude
 mkdir -p .devcache
-# The GPU grid's finished cells so far (results/gpu_session, committed): copied as .devruns, the
-# grid on the GPU host skips them instead of training them again (same spec, same config hashes).
+# The GPU grids' finished cells so far (results/gpu_session, results/fig1_500k, committed): copied as
+# .devruns, the grid on the GPU host skips them instead of training them again (same spec, same
+# config hashes).
 rm -rf .devruns && mkdir -p .devruns
-[ -d results/gpu_session ] && cp -r results/gpu_session .devruns/
+for d in results/gpu_session results/fig1_500k; do
+  if [ -d "$d" ]; then cp -r "$d" .devruns/; fi
+done
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
   --platform manylinux2014_x86_64 --platform manylinux1_x86_64 -d .whl \

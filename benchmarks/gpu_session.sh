@@ -11,9 +11,11 @@
 set -u
 source benchmarks/device_env.sh
 mkdir -p "$OUT" /tmp/runs
-# Finished grid cells carried from the repo (device_prep.sh puts results/gpu_session in .devruns):
-# the grid skips them. Only on a fresh machine: a warm one's /tmp/runs has newer checkpoints.
-if [ -d .devruns/gpu_session ] && [ ! -d /tmp/runs/gpu_session ]; then cp -r .devruns/gpu_session /tmp/runs/; fi
+# Finished grid cells carried from the repo (device_prep.sh copies the GPU grids' results dirs into
+# .devruns): the grid skips them. Only on a fresh machine: a warm one's /tmp/runs has newer checkpoints.
+for d in .devruns/*/; do
+  [ -d "$d" ] && [ ! -d "/tmp/runs/$(basename "$d")" ] && cp -r "$d" /tmp/runs/
+done
 budget=${BUDGET:-570}
 t0=$SECONDS
 left() { echo $((budget - (SECONDS - t0))); }
@@ -59,6 +61,13 @@ for part in ${1//,/ }; do
       job grid "${GRID_MIN:-400}" "$gmax" python3 -m mjx_vcf.cli grid experiments/gpu_session.yaml --out /tmp/runs/gpu_session \
         --pack --jobs "${GRID_JOBS:-3}" --compile-cache /tmp/jax_cache --time-limit $((gmax - 30)) \
         ${GRID_ONLY:+--only "$GRID_ONLY"} ;;
+    fig1)  # the paper's Figure 1 at 500k (experiments/fig1_500k.yaml): the unit FIG1_ONLY names, e.g.
+      # env=FetchSlide,method=her,method=oracle-cf, one worker per cell sharing the GPU; the cells
+      # checkpoint at their last round boundary that fits and stop; a repeated call on the same host resumes.
+      fmax=$(left)
+      job fig1 240 "$fmax" python3 -m mjx_vcf.cli grid experiments/fig1_500k.yaml --out /tmp/runs/fig1_500k \
+        --jobs "${FIG1_JOBS:-2}" --compile-cache /tmp/jax_cache --time-limit $((fmax - 40)) --no-report \
+        --only "${FIG1_ONLY:?name the unit: FIG1_ONLY=env=FetchSlide,method=her,method=oracle-cf}" ;;
     packbench)  # what packing buys on the GPU: three methods alone vs packed (compile + round times)
       job packbench 200 400 python3 benchmarks/pack_bench.py --env FetchPush --methods her,per,oracle-cf \
         --num-envs 64 --backend mjx --rounds 2 --out "$OUT" ;;

@@ -49,6 +49,33 @@ results:
     success: 0.62
     seeds: 3
     wording: "Across all three Fetch envs, verified-CF averages 0.61 and VLM-CF averages 0.62"
+# The paper's stated differences between two methods on one env, each at its stated horizon
+# (mjx_vcf.experiments.paper.compare_difference): `difference` = method@horizon minus
+# baseline@baseline_horizon (baseline_horizon defaults to horizon).
+differences:
+  - id: verified-cf-minus-her-slide
+    method: verified-cf
+    baseline: her
+    env: FetchSlide
+    horizon: 500000
+    baseline_horizon: 250000
+    difference: 0.43
+    wording: "On FetchSlide, verified-CF reaches mean success 0.617 across three seeds, +0.43 over HER@250k (0.18)"
+  - id: verified-cf-minus-per-slide
+    method: verified-cf
+    baseline: per
+    env: FetchSlide
+    horizon: 500000
+    baseline_horizon: 3000000
+    difference: 0.51
+    wording: "and +0.51 over PER@3M (0.10)"
+  - id: geometric-cf-minus-her-pickandplace
+    method: geometric-cf
+    baseline: her
+    env: FetchPickAndPlace
+    horizon: 250000
+    difference: 0.05
+    wording: "A hand-designed counterfactual baseline using geometric rules in place of a VLM only improves HER by +0.05 on FetchPickAndPlace at 250k steps."
 # Table 1's pivotal teleport-collapse contrast (Appendix D), recomputed by the report from the
 # paper's own counts as a check of the stated p-value.
 table1_contrast:

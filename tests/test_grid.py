@@ -415,8 +415,9 @@ def test_shards_split_cells_evenly_by_horizon():
 
 
 def _fake_cell(
-    method: str, env: str, finals: list[float], steps: int, provider=None
+    method: str, env: str, finals: list[float], steps: int, provider=None, curve=None
 ) -> cell_results_mod.CellResult:
+    """A finished cell; ``curve`` adds evaluations {env_steps: per-seed success} before the final one."""
     cell = {
         "method": method,
         "env": env,
@@ -428,13 +429,14 @@ def _fake_cell(
         "dir": "x",
         "config_hash": "h",
     }
+    points = {0: [0, 0, 0], **(curve or {}), steps: finals}
     return cell_results_mod.CellResult(
         cell,
         "done",
         "",
         "x",
-        np.array([0, steps]),
-        np.array([[0, 0, 0], finals]),
+        np.array(sorted(points)),
+        np.array([points[k] for k in sorted(points)], np.float64),
         [1, 2, 3],
         stats=stats_mod.seed_stats(finals),
     )
@@ -458,6 +460,108 @@ def test_paper_comparison_statements():
         vref, [_fake_cell("verified-cf", "FetchSlide", [0.6, 0.6, 0.6], 500_000, provider="geometric")]
     )
     assert "provider=geometric" in stand_in["statement"] and "not a VLM" in stand_in["statement"]
+
+
+def test_a_longer_run_is_read_at_the_papers_horizon():
+    """HER@250k off a 500k curve: the 250k evaluation is compared, within the paper's horizon."""
+    ref = {"method": "her", "env": "FetchSlide", "horizon": 250_000, "success": 0.18, "wording": "w"}
+    her = _fake_cell("her", "FetchSlide", [0.6, 0.62, 0.64], 500_000, curve={250_000: [0.1, 0.2, 0.3]})
+    out = paper_mod.compare_reference(ref, [her])
+    assert out["read_at"] == 250_000 and out["ours"]["mean"] == pytest.approx(0.2)
+    assert "read off our 500k curve at its 250k evaluation" in out["statement"]
+    assert "different horizon" not in out["statement"] and "inside our 95% CI" in out["statement"]
+    assert out["ours_horizons"] == [250_000]
+    # Without an evaluation at 250k the comparison stays a cross-horizon one.
+    her = _fake_cell("her", "FetchSlide", [0.6, 0.62, 0.64], 500_000, curve={240_000: [0.1, 0.2, 0.3]})
+    assert "different horizon (ours 500k, paper 250k)" in paper_mod.compare_reference(ref, [her])["statement"]
+
+
+def test_welch_difference_matches_scipy():
+    from scipy import stats as sps
+
+    a, b = [0.55, 0.7, 0.6], [0.1, 0.25, 0.15, 0.2]
+    d = stats_mod.difference_stats(a, b)
+    welch = sps.ttest_ind(a, b, equal_var=False)
+    low, high = welch.confidence_interval(0.95)
+    assert d.mean == pytest.approx(np.mean(a) - np.mean(b))
+    assert (d.ci_low, d.ci_high) == (pytest.approx(low), pytest.approx(high))
+    assert d.dof == pytest.approx(welch.df)
+    assert stats_mod.difference_statement(d) == "higher by 0.44: the 95% CI [0.29, 0.59] excludes 0"
+    same = stats_mod.difference_stats([0.2, 0.3, 0.4], [0.25, 0.3, 0.35])
+    assert stats_mod.difference_statement(same).startswith("no detectable difference")
+    flat = stats_mod.difference_stats([0.0, 0.0, 0.0], [0.05, 0.05, 0.05])
+    assert flat.se == 0 and math.isnan(flat.ci_low) and "no CI" in stats_mod.difference_statement(flat)
+    # The envs average: mean of the differences, SE = sqrt(sum SE^2) / k, Satterthwaite d.f.
+    e = stats_mod.difference_stats([0.3, 0.4, 0.2], [0.1, 0.1, 0.15])
+    avg = stats_mod.average_differences([d, e])
+    var = d.se**2 + e.se**2
+    assert avg.mean == pytest.approx((d.mean + e.mean) / 2) and avg.se == pytest.approx(math.sqrt(var) / 2)
+    assert avg.dof == pytest.approx(var**2 / (d.se**4 / d.dof + e.se**4 / e.dof))
+    t = sps.t.ppf(0.975, avg.dof)
+    assert avg.ci_low == pytest.approx(avg.mean - t * avg.se)
+
+
+def test_differences_from_her_and_the_papers_differences():
+    from mjx_vcf.experiments import differences as diff_mod
+
+    grid = {"envs": ["FetchPush", "FetchPickAndPlace"], "methods": ["her", "geometric-cf", "per"]}
+    results = [
+        _fake_cell("her", "FetchPush", [0.1, 0.2, 0.15], 500_000),
+        _fake_cell("geometric-cf", "FetchPush", [0.5, 0.6, 0.55], 500_000),
+        _fake_cell("per", "FetchPush", [0.0, 0.05, 0.0], 200_000),  # shorter, no 200k point in HER's curve
+        _fake_cell("her", "FetchPickAndPlace", [0.3, 0.4, 0.35], 500_000, curve={250_000: [0.1, 0.1, 0.2]}),
+        _fake_cell(
+            "geometric-cf", "FetchPickAndPlace", [0.3, 0.5, 0.4], 500_000, curve={250_000: [0.1, 0.2, 0.2]}
+        ),
+        _fake_cell("per", "FetchPickAndPlace", [0.0, 0.0, 0.1], 250_000),  # read at HER's 250k point
+    ]
+    rows = {(r["env"], r["label"]): r for r in diff_mod.difference_rows(grid, results)}
+    push = rows[("FetchPush", "geometric-cf")]
+    assert push["horizon"] == 500_000 and push["stats"]["mean"] == pytest.approx(0.4)
+    assert "higher by 0.40" in push["statement"]
+    assert (
+        rows[("FetchPush", "per")]["stats"] is None
+        and "different horizons" in rows[("FetchPush", "per")]["statement"]
+    )
+    pnp = rows[("FetchPickAndPlace", "per")]
+    assert pnp["horizon"] == 250_000 and pnp["stats"]["mean"] == pytest.approx(0.1 / 3 - 0.4 / 3)
+    averages = {a["label"]: a for a in diff_mod.average_rows(grid, list(rows.values()))}
+    assert averages["geometric-cf"]["stats"]["mean"] == pytest.approx((0.4 + 0.05) / 2)
+    assert averages["per"]["stats"] is None and "incomplete: FetchPush" in averages["per"]["statement"]
+    # The paper's "+0.05 over HER on FetchPickAndPlace at 250k", from both curves' 250k points.
+    ref = {
+        "method": "geometric-cf",
+        "baseline": "her",
+        "env": "FetchPickAndPlace",
+        "horizon": 250_000,
+        "difference": 0.05,
+        "wording": "w",
+    }
+    out = paper_mod.compare_difference(ref, results)
+    assert out["ours"]["mean"] == pytest.approx(0.5 / 3 - 0.4 / 3)
+    assert "the paper's +0.05 lies inside our 95% CI" in out["statement"]
+    missing = paper_mod.compare_difference({**ref, "method": "verified-cf", "horizon": 500_000}, results)
+    assert missing["ours"] is None and "verified-cf not in this grid" in missing["statement"]
+
+
+def test_figure1_marks_the_papers_values(tmp_path, monkeypatch):
+    from mjx_vcf.experiments import figures as figures_mod
+
+    drawn = []
+    monkeypatch.setattr(figures_mod, "save_figure", lambda fig, stem: drawn.append(fig) or [stem])
+    grid = {"name": "g", "envs": ["FetchSlide"], "methods": ["her", "per"], "seeds": [1, 2, 3]}
+    results = [_fake_cell(m, "FetchSlide", [0.1, 0.2, 0.3], 500_000) for m in ("her", "per")]
+    reference = {
+        "results": [
+            {"method": "her", "env": "FetchSlide", "horizon": 250_000, "success": 0.18},
+            {"method": "per", "envs": ["FetchSlide", "FetchPush"], "horizon": 1, "success": 0.5},
+        ]
+    }
+    figures_mod.plot_figure1(grid, results, str(tmp_path / "fig1"), reference)
+    (ax,) = drawn[0].axes
+    marks = [c for c in ax.collections if c.get_label() == "paper (its horizon)"]
+    assert len(marks) == 1 and np.allclose(marks[0].get_offsets()[0][1], 0.18)  # the average is no bar's
+    assert "250k" in [t.get_text() for t in ax.texts]
 
 
 # -- Table 1 --------------------------------------------------------------------------------------------

@@ -30,3 +30,28 @@ def test_documented_gpu_session_parts_exist():
                 used.update(match.split(","))
     assert used, "the docs name no gpu_session.sh parts"
     assert used <= parts, f"documented but missing: {sorted(used - parts)}"
+
+
+def test_documented_fig1_units_name_runnable_cells():
+    """Every FIG1_ONLY unit in the docs selects cells of experiments/fig1_500k.yaml that need no VLM,
+    and the units together cover all of them (none is left out of the plan, none runs twice)."""
+    from mjx_vcf.experiments import cells, spec
+
+    plan = cells.plan(spec.load_spec(os.path.join(ROOT, "experiments", "fig1_500k.yaml")))
+    runnable = {(c.env, c.method) for c in plan if c.runnable}
+    assert len(runnable) == 24
+    texts = []
+    for path in (os.path.join("benchmarks", "README.md"), os.path.join("experiments", "fig1_500k.yaml")):
+        with open(os.path.join(ROOT, path)) as f:
+            texts.append(f.read())
+    units = re.findall(r"FIG1_ONLY=(\S+)", texts[0])
+    assert len(units) >= 4
+    for unit in units:
+        pairs = dict(kv.split("=", 1) for kv in unit.split(",") if kv.startswith("env="))
+        methods = [kv.split("=", 1)[1] for kv in unit.split(",") if kv.startswith("method=")]
+        assert len(pairs) == 1 and methods, unit
+        assert {(pairs["env"], m) for m in methods} <= runnable, unit
+    # The spec's own order: units 1-4 name every FetchSlide cell exactly once.
+    listed = re.findall(r"\d+\. env=(\w+),method=([\w+-]+),method=([\w+-]+)", texts[1])
+    named = [(env, m) for env, *ms in listed for m in ms]
+    assert len(named) == len(set(named)) and {m for _, m in named} == {m for _, m in runnable}

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from mjx_vcf.experiments.cell_results import CellResult, methods_in_order
+from mjx_vcf.experiments.spec import format_steps
 from mjx_vcf.experiments.stats import se_over_seeds
 from mjx_vcf.runlog import atomic_path
 
@@ -42,9 +43,27 @@ def figure_title(grid: Mapping[str, Any], what: str) -> str:
     return f"{grid['name']}: {what}" + (f"\n{grid['note']}" if grid.get("note") else "")
 
 
-def plot_figure1(grid: Mapping[str, Any], results: Sequence[CellResult], stem: str) -> list[str]:
-    """Grouped bars per env (methods as bars), mean ± SE, seeds as dots, horizon stamped under each bar."""
+def paper_values(reference: Mapping[str, Any] | None) -> dict[tuple[str, str], tuple[float, int]]:
+    """The paper's single-env success values by (env, method): (value, its horizon)."""
+    out = {}
+    for ref in (reference or {}).get("results", []):
+        if ref.get("env") and not ref.get("envs"):
+            out[(ref["env"], ref["method"])] = (float(ref["success"]), int(ref["horizon"]))
+    return out
+
+
+def plot_figure1(
+    grid: Mapping[str, Any],
+    results: Sequence[CellResult],
+    stem: str,
+    reference: Mapping[str, Any] | None = None,
+) -> list[str]:
+    """Grouped bars per env (methods as bars), mean ± SE, seeds as dots, horizon stamped under each
+    bar; the paper's value for a cell (``reference``) as an open diamond beside its bar, with the
+    paper's horizon written next to it."""
     plt = pyplot()
+    paper = paper_values(reference)
+    paper_labelled = False
     envs, labels = grid["envs"], methods_in_order(grid, results)
     colors = plt.get_cmap("tab10")
     width, gap = 0.8, 1.0
@@ -79,6 +98,30 @@ def plot_figure1(grid: Mapping[str, Any], results: Sequence[CellResult], stem: s
                 ax.bar(x, 0, width * 0.9, color=color, label=label if e == 0 else None)
                 text = "not run" if r is None or r.status == "not-run-needs-VLM" else r.status
                 ax.text(x, 0.02, text, rotation=90, ha="center", va="bottom", fontsize=7, color="grey")
+            method = r.cell["method"] if r is not None else label
+            if (env, method) in paper and not (r is not None and r.cell.get("stand_in")):
+                value, horizon = paper[(env, method)]
+                ax.scatter(
+                    x + width * 0.3,
+                    value,
+                    marker="D",
+                    s=28,
+                    facecolors="none",
+                    edgecolors="crimson",
+                    linewidths=1.2,
+                    zorder=4,
+                    label=None if paper_labelled else "paper (its horizon)",
+                )
+                ax.annotate(
+                    format_steps(horizon),
+                    xy=(x + width * 0.3, value),
+                    xytext=(4, 0),
+                    textcoords="offset points",
+                    fontsize=6,
+                    color="crimson",
+                    va="center",
+                )
+                paper_labelled = True
             stamp = r.horizon_stamp if r is not None else ""
             ax.annotate(
                 stamp,
@@ -109,7 +152,7 @@ def plot_figure1(grid: Mapping[str, Any], results: Sequence[CellResult], stem: s
         fontsize=9,
     )
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=7, ncol=min(7, len(labels)), loc="upper center", frameon=False)
+    ax.legend(fontsize=7, ncol=min(7, len(labels) + paper_labelled), loc="upper center", frameon=False)
     fig.tight_layout()
     paths = save_figure(fig, stem)
     plt.close(fig)

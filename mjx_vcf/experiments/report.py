@@ -19,8 +19,9 @@ from typing import Any
 from mjx_vcf.errors import UserError
 from mjx_vcf.experiments.cell_results import load_results, methods_in_order
 from mjx_vcf.experiments.channels import channel_curves, plot_channels
+from mjx_vcf.experiments.differences import average_rows, difference_rows, public
 from mjx_vcf.experiments.figures import plot_figure1, plot_learning_curves
-from mjx_vcf.experiments.paper import compare_reference, load_reference
+from mjx_vcf.experiments.paper import compare_difference, compare_reference, load_reference
 from mjx_vcf.experiments.results_page import results_md
 from mjx_vcf.experiments.stats import CONFIDENCE
 from mjx_vcf.experiments.table1 import table1_section
@@ -52,6 +53,9 @@ def build_report(
         reference_source = f"the copy in grid.json of {grid.get('reference_file') or 'the grid reference'}"
     rows = [cell_row(r, seeds) for r in results]
     comparisons = [compare_reference(ref, results) for ref in (reference or {}).get("results", [])]
+    paper_differences = [compare_difference(ref, results) for ref in (reference or {}).get("differences", [])]
+    differences = difference_rows(grid, results)
+    difference_averages = average_rows(grid, differences)
     averages = []
     # The paper's three-env averages, plus the grid's own envs where those differ.
     fetch3 = ["FetchPush", "FetchPickAndPlace", "FetchSlide"]
@@ -80,7 +84,7 @@ def build_report(
     table1 = table1_section(dirs, contrast if contrast is not None else grid.get("contrast"), reference)
     paths: dict[str, Any] = {
         "cells_csv": write_cells_csv(os.path.join(out_dir, "cells.csv"), rows),
-        "fig1": plot_figure1(grid, results, os.path.join(out_dir, "fig1")),
+        "fig1": plot_figure1(grid, results, os.path.join(out_dir, "fig1"), reference),
         "learning_curves": plot_learning_curves(grid, results, os.path.join(out_dir, "learning_curves")),
     }
     channels = channel_curves(results)
@@ -108,13 +112,25 @@ def build_report(
             if len(r.steps)
         },
         "averages": averages,
+        "differences": {"per_env": public(differences), "averages": difference_averages},
         "paper_comparison": comparisons,
+        "paper_differences": paper_differences,
         "table1": {k: v for k, v in table1.items() if k != "markdown"},
     }
     write_json_atomic(os.path.join(out_dir, "summary.json"), summary)
     paths["summary_json"] = os.path.join(out_dir, "summary.json")
     md = results_md(
-        out_dir, grid, results, comparisons, averages, table1, reference, channels, reference_source
+        out_dir,
+        grid,
+        results,
+        comparisons,
+        averages,
+        table1,
+        reference,
+        channels,
+        reference_source,
+        differences=(differences, difference_averages),
+        paper_differences=paper_differences,
     )
     paths["results_md"] = os.path.join(out_dir, "RESULTS.md")
     write_text_atomic(paths["results_md"], md)

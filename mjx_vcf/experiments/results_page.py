@@ -23,6 +23,8 @@ def results_md(
     reference: Mapping[str, Any] | None,
     channels: Sequence[ChannelCurve] = (),
     reference_source: str | None = None,
+    differences: tuple[Sequence[Mapping[str, Any]], Sequence[Mapping[str, Any]]] = ((), ()),
+    paper_differences: Sequence[Mapping[str, Any]] = (),
 ) -> str:
     """RESULTS.md of a grid from what :func:`mjx_vcf.experiments.report.build_report` computed."""
     seeds = grid["seeds"]
@@ -95,11 +97,13 @@ def results_md(
             ),
             "",
         ]
+    parts += difference_section(*differences)
     parts += [
         "## Figures",
         "",
         "Figure 1 (final success per env and method, mean ± SE, seeds as dots, training horizon stamped "
-        "under each bar; a hatched bar is a stand-in in the VLM slot):",
+        "under each bar; a hatched bar is a stand-in in the VLM slot; an open red diamond is the "
+        "paper's reported value for that cell, its horizon written beside it):",
         "",
         "![Figure 1](fig1.png)",
         "",
@@ -139,6 +143,28 @@ def results_md(
             ),
             "",
         ]
+    if reference is not None and paper_differences:
+        parts += [
+            "The paper's differences between two methods, beside ours (Welch's difference of our two "
+            "cells, each read at the paper's horizon for it):",
+            "",
+            md_table(
+                ["paper", "difference", "env", "paper value", "ours", "statement"],
+                [
+                    [
+                        f"“{c['wording']}”",
+                        f"{c['method']}@{format_steps(int(c['horizon']))} − "
+                        f"{c['baseline']}@{format_steps(int(c.get('baseline_horizon', c['horizon'])))}",
+                        c["env"],
+                        f"{float(c['difference']):+g}",
+                        c["ours_text"],
+                        c["statement"],
+                    ]
+                    for c in paper_differences
+                ],
+            ),
+            "",
+        ]
     not_run = [r for r in results if not r.done]
     parts += ["## Cells not finished or not run", ""]
     parts += [f"- `{r.cell['env']}` / `{r.label}`: {r.status_text()}" for r in not_run] or ["- none"]
@@ -155,3 +181,43 @@ def results_md(
         "",
     ]
     return "\n".join(parts)
+
+
+def difference_section(rows: Sequence[Mapping[str, Any]], averages: Sequence[Mapping[str, Any]]) -> list[str]:
+    """RESULTS.md's table of every method's difference from the baseline (HER), per env and averaged."""
+    if not rows:
+        return []
+    base = rows[0]["baseline"]
+    parts = [
+        f"**Difference from {base}** (final success of the method minus {base}'s in the same env, both "
+        f"read at the same horizon; Welch's SE = √(SE²+SE²) and 95% t CI at the Welch-Satterthwaite d.f.; "
+        "the seeds are independent runs, not pairs):",
+        "",
+        md_table(
+            ["env", "method", "horizon", f"method − {base}", "95% t CI", "d.f.", "statement"],
+            [
+                [
+                    r["env"],
+                    r["label"],
+                    format_steps(r["horizon"]) if r["horizon"] else "—",
+                    r["text"],
+                    r["ci"],
+                    f"{r['stats']['dof']:.1f}" if r["stats"] and r["stats"]["dof"] is not None else "—",
+                    r["statement"],
+                ]
+                for r in rows
+            ],
+        ),
+        "",
+    ]
+    if averages:
+        parts += [
+            "Averaged over envs (mean of the per-env differences; SE = √ΣSE²/k, Satterthwaite d.f.):",
+            "",
+            md_table(
+                ["method", "envs", f"method − {base}", "95% t CI", "statement"],
+                [[a["label"], ", ".join(a["envs"]), a["text"], a["ci"], a["statement"]] for a in averages],
+            ),
+            "",
+        ]
+    return parts

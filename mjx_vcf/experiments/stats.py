@@ -34,7 +34,8 @@ class SeedStats:
     mean: float
     sd: float
     se: float
-    dof: int
+    dof: float
+    """Degrees of freedom of the interval: n - 1 for one cell, Welch-Satterthwaite for a difference."""
     t_crit: float
     ci_low: float
     ci_high: float
@@ -56,7 +57,7 @@ class SeedStats:
         return "n/a" if math.isnan(self.ci_low) else f"[{self.ci_low:.{digits}f}, {self.ci_high:.{digits}f}]"
 
 
-def t_interval(mean: float, se: float, dof: int, n: int, sd: float = math.nan) -> SeedStats:
+def t_interval(mean: float, se: float, dof: float, n: int, sd: float = math.nan) -> SeedStats:
     """The CI mean ± t(1 - (1 - CONFIDENCE) / 2, dof) · se (NaN when dof < 1)."""
     from scipy import stats
 
@@ -86,6 +87,53 @@ def average_stats(parts: Sequence[SeedStats]) -> SeedStats:
     mean = float(np.mean([p.mean for p in parts]))
     se = math.sqrt(sum(p.se**2 for p in parts)) / k
     return t_interval(mean, se, sum(p.n - 1 for p in parts), sum(p.n for p in parts))
+
+
+NO_SPREAD = 1e-9
+"""An SE below this is rounding noise of equal seeds (success rates are multiples of 1/episodes)."""
+
+
+def difference_stats(a: Sequence[float], b: Sequence[float]) -> SeedStats:
+    """Mean of ``a`` minus mean of ``b`` over independent seeds (two methods' cells): Welch's
+    SE = sqrt(s_a²/n_a + s_b²/n_b) and a 95% t CI at the Welch-Satterthwaite d.f. (``n`` is
+    n_a + n_b). Two cells whose seeds all agree have SE 0: no interval (a t CI needs a spread)."""
+    sa, sb = seed_stats(a), seed_stats(b)
+    n, mean = sa.n + sb.n, sa.mean - sb.mean
+    if sa.n < 2 or sb.n < 2:
+        return SeedStats(n, mean, math.nan, math.nan, 0, math.nan, math.nan, math.nan)
+    va, vb = sa.se**2, sb.se**2
+    se = math.sqrt(va + vb)
+    if se < NO_SPREAD:
+        return SeedStats(n, mean, 0.0, 0.0, n - 2, math.nan, math.nan, math.nan)
+    dof = (va + vb) ** 2 / (va**2 / (sa.n - 1) + vb**2 / (sb.n - 1))
+    return t_interval(mean, se, dof, n)
+
+
+def average_differences(parts: Sequence[SeedStats]) -> SeedStats:
+    """The mean of independent differences (a method's difference from a baseline averaged over
+    envs): SE = sqrt(Σ SE²) / k, d.f. by Satterthwaite's rule for a sum, (Σ SE²)² / Σ (SE⁴ / d.f.)."""
+    k = len(parts)
+    mean = float(np.mean([p.mean for p in parts]))
+    n = sum(p.n for p in parts)
+    if any(math.isnan(p.se) for p in parts):
+        return SeedStats(n, mean, math.nan, math.nan, 0, math.nan, math.nan, math.nan)
+    var = sum(p.se**2 for p in parts)
+    if math.sqrt(var) < NO_SPREAD:
+        return SeedStats(n, mean, 0.0, 0.0, sum(p.dof for p in parts), math.nan, math.nan, math.nan)
+    dof = var**2 / sum(p.se**4 / p.dof for p in parts if p.se >= NO_SPREAD)
+    return t_interval(mean, math.sqrt(var) / k, dof, n)
+
+
+def difference_statement(d: SeedStats, what: str = "") -> str:
+    """Plain words for a difference's 95% CI: which side of 0 it lies on, or that it contains 0."""
+    if d.n == 0 or math.isnan(d.mean):
+        return "no difference computed"
+    word = "higher" if d.mean > 0 else "lower"
+    if math.isnan(d.ci_low):
+        return f"{what}{word} by {abs(d.mean):.2f}; no CI (fewer than 2 seeds in a cell, or no spread over seeds)"
+    if d.ci_low > 0 or d.ci_high < 0:
+        return f"{what}{word} by {abs(d.mean):.2f}: the 95% CI {d.fmt_ci()} excludes 0"
+    return f"no detectable difference: the 95% CI {d.fmt_ci()} contains 0"
 
 
 def se_over_seeds(success: np.ndarray) -> np.ndarray:
