@@ -20,7 +20,11 @@ host loop around it (evaluation, logs, checkpoints) is :class:`mjx_vcf.train.Tra
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import functools
+import json
+import os
 from collections.abc import Sequence
 from typing import Any
 
@@ -29,7 +33,7 @@ import jax.numpy as jnp
 from flax import struct
 
 import envs
-from mjx_vcf import counterfactual, distributed
+from mjx_vcf import counterfactual, distributed, faults
 from mjx_vcf.config import ConfigError, TrainConfig
 from mjx_vcf.group import Group, SeedState
 from mjx_vcf.health import nonfinite
@@ -54,6 +58,37 @@ def committed(tree: Any) -> Any:
     recompiled its whole training program: on the H100 grid a resumed pack spent its call
     compiling (benchmarks/results/h100_2026-12-14/grid_pack_calls.md)."""
     return jax.tree.map(lambda x: jax.device_put(x, x.sharding), tree)
+
+
+HOST_ONLY_FIELDS = (
+    "out_dir",
+    "total_steps",
+    "eval_every",
+    "eval_episodes",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "progress",
+    "tensorboard",
+)
+"""TrainConfig fields that only the host loop reads (its schedule, logs and files), never the
+device program: runs that differ only in these lower to one program (tests/test_train.py checks
+it), so one process may share a Program, and its compiled executables, between them."""
+
+SHARED_PROGRAMS = 8
+"""Programs :meth:`Program.shared` keeps per process (least recently used dropped first)."""
+
+_shared: collections.OrderedDict[str, Program] = collections.OrderedDict()
+
+
+def sharing_key(configs: Sequence[TrainConfig], mesh: distributed.Mesh | None) -> str | None:
+    """What identifies a Program among the ones this process built: every config with its
+    host-only fields blanked, and the test-only fault plan. None (never shared): a device mesh,
+    or a host VLM channel (its runtime is per run)."""
+    if mesh is not None or any(c.needs_vlm for c in configs):
+        return None
+    blank = {f: getattr(TrainConfig, f) for f in HOST_ONLY_FIELDS}
+    device_side = [dataclasses.replace(c, **blank).to_dict() for c in configs]
+    return json.dumps([device_side, os.environ.get(faults.ENV_VAR, "")], sort_keys=True, default=str)
 
 
 class Program:
@@ -102,6 +137,25 @@ class Program:
         )
         self.evaluate = lay.jit(self._evaluate, (seeds, rep), rep, static_argnums=(2,))
         self.init_states = lay.jit(self._init_states, (rep,), (seeds, rep))
+        self.executables: dict[int, Any] = {}
+        """``run_rounds`` compiled per chunk length (by :class:`~mjx_vcf.train.Trainer`)."""
+
+    @classmethod
+    def shared(cls, configs: Sequence[TrainConfig], mesh: distributed.Mesh | None = None) -> Program:
+        """The Program of ``configs``: one this process already built for configs that differ only
+        in :data:`HOST_ONLY_FIELDS` (a resume, a longer run, a pack run again), else a new one.
+        Its compiled executables come with it, so such a run compiles nothing; in particular a C
+        MuJoCo program, whose host callbacks keep it out of the persistent compilation cache."""
+        key = sharing_key(configs, mesh)
+        if key is None:
+            return cls(configs, mesh)
+        if key in _shared:
+            _shared.move_to_end(key)
+            return _shared[key]
+        program = _shared[key] = cls(configs, mesh)
+        while len(_shared) > SHARED_PROGRAMS:
+            _shared.popitem(last=False)
+        return program
 
     def _part(self, tree: Any) -> tuple:
         """A tree along the joint seed axis -> one per group (inverse of :func:`concat_seeds`)."""

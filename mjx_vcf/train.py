@@ -103,7 +103,7 @@ class Trainer:
         """``mesh`` overrides ``config.devices`` (see mjx_vcf.distributed and docs/distributed.md)."""
         config = config.validate()
         mesh = mesh if mesh is not None else distributed.make_mesh(config.devices)
-        self._setup((config,), (run_dir or config.out_dir,), Program((config,), mesh), pack=False)
+        self._setup((config,), (run_dir or config.out_dir,), Program.shared((config,), mesh), pack=False)
 
     @classmethod
     def packed(
@@ -116,7 +116,7 @@ class Trainer:
         if len(run_dirs) != len(configs) or len(set(run_dirs)) != len(run_dirs):
             raise ConfigError(f"a pack of {len(configs)} runs needs as many distinct run directories")
         self = cls.__new__(cls)
-        self._setup(configs, tuple(run_dirs), Program(configs), pack=True)
+        self._setup(configs, tuple(run_dirs), Program.shared(configs), pack=True)
         return self
 
     def _setup(
@@ -153,8 +153,6 @@ class Trainer:
                 file=sys.stderr,
                 flush=True,
             )
-        # Compiled ahead of time per chunk length, so chunk times (and SPS) never include compiling.
-        self._executables: dict[int, Any] = {}
         self.compile_s = 0.0
         self.startup_s: float | None = None
         """Seconds from process start to this process's first training chunk (imports, env build,
@@ -184,20 +182,21 @@ class Trainer:
     # -- checkpoints ----------------------------------------------------------------------------
     def _save(self, states: tuple, progress: Progress, eval_index: int, wall: float) -> None:
         t0 = time.time()
-        for g, s, run_dir in zip(self.program.groups, states, self.run_dirs, strict=True):
+        # The run's own configs (a shared Program's groups hold the first run's host-only fields).
+        for c, g, s, run_dir in zip(self.configs, self.program.groups, states, self.run_dirs, strict=True):
             meta = {
                 "env_steps": int(progress.env_steps),
                 "rounds": int(progress.rounds),
                 "eval_index": eval_index,
                 "wall_s": wall,
-                "config": g.config.to_dict(),
+                "config": c.to_dict(),
             }
             checkpoint.save(
                 run_dir,
                 int(progress.rounds),
                 {"states": g.layout.real_states(s), "progress": progress},
                 meta,
-                g.config.keep_checkpoints,
+                c.keep_checkpoints,
             )
         self._last_saved = int(progress.env_steps)
         self._save_s = time.time() - t0
@@ -326,15 +325,18 @@ class Trainer:
             )
 
     def _executable(self, n: int, states: tuple, progress: Progress, logs: list[RunLogger]) -> Callable:
-        """The training program for chunks of ``n`` rounds, compiled on first use (and logged)."""
-        if n not in self._executables:
+        """The training program for chunks of ``n`` rounds, compiled ahead of time on first use
+        (and logged), so chunk times (and SPS) never include compiling. A Program shared with an
+        earlier run of this process (:meth:`Program.shared`) brings its executables along."""
+        executables = self.program.executables
+        if n not in executables:
             t0 = time.time()
-            self._executables[n] = self.program.run_rounds.lower(states, progress, n).compile()
+            executables[n] = self.program.run_rounds.lower(states, progress, n).compile()
             seconds = time.time() - t0
             self.compile_s += seconds
             for log in logs:
                 log.write("event", int(progress.env_steps), event="compiled", rounds=n, compile_s=seconds)
-        return self._executables[n]
+        return executables[n]
 
     def _train_chunk(
         self, states: tuple, progress: Progress, logs: list[RunLogger]

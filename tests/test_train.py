@@ -461,6 +461,43 @@ def test_resumed_states_lower_to_the_fresh_program(tiny_run):
     assert fresh == resumed
 
 
+def test_host_only_fields_leave_the_program_unchanged(tiny_run, tmp_path, monkeypatch):
+    """Runs that differ only in the host loop's fields lower to one training program (so a process
+    may share it: Program.shared); a device-side field makes a new one."""
+    from mjx_vcf.program import HOST_ONLY_FIELDS, Program, committed
+    from mjx_vcf.train import Trainer
+
+    def lowered(config):
+        program = Program((config,))
+        states, progress = committed(program.init_states(program.seed_keys()))
+        return program.run_rounds.lower(states, progress, 1).as_text()
+
+    base = tiny_config(str(tmp_path / "a"))
+    other = dataclasses.replace(
+        base,
+        out_dir=str(tmp_path / "b"),
+        total_steps=800,
+        eval_every=400,
+        eval_episodes=2,
+        checkpoint_every=400,
+        keep_checkpoints=1,
+        progress=True,
+        tensorboard=True,
+    )
+    assert {
+        f.name for f in dataclasses.fields(base) if getattr(base, f.name) != getattr(other, f.name)
+    } == set(HOST_ONLY_FIELDS)
+    assert lowered(base) == lowered(other)
+    # One Program (with its compiled chunks) serves both runs in this process ...
+    first = Trainer(tiny_config(str(tmp_path / "c")), str(tmp_path / "c"))
+    assert Trainer(other, other.out_dir).program is first.program
+    # ... but not a run with other physics threads, other seeds, or under a fault plan.
+    assert Trainer(tiny_config(str(tmp_path / "d"), threads=1)).program is not first.program
+    assert Program.shared((dataclasses.replace(base, seeds=(1,)),)) is not first.program
+    monkeypatch.setenv("MJX_VCF_FAULT", "nan_reward@250")
+    assert Program.shared((base,)) is not first.program
+
+
 def test_deadline_stops_at_a_checkpoint_and_the_resumed_run_is_unchanged(tiny_run, tmp_path):
     """A deadline already passed: the run stops after its first chunk with a checkpoint there and
     no summary; resumed without one, every logged number equals the uninterrupted run's."""
