@@ -14,6 +14,8 @@ import importlib
 import os
 from typing import Any
 
+from envs.xla_cpu import use_cpu_defaults
+
 # Headless rendering: the GL backend must be chosen before mujoco is first imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -23,6 +25,8 @@ except ModuleNotFoundError as e:
     if e.name != "gymnasium":
         raise
 from envs.tasks import TASKS
+
+use_cpu_defaults()  # before JAX's CPU backend starts (envs/xla_cpu.py says why)
 
 _LAZY = ("EnvConfig", "FetchEnv", "State")
 """Names of :mod:`envs.base` (which imports JAX and MuJoCo) that the package exports."""

@@ -11,6 +11,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import jax
 import pytest
 
+import envs  # imported first: it turns XLA:CPU's fusion emitters off before JAX's CPU backend starts
+
 # One cache directory per pytest-xdist worker: two processes writing one entry at once could leave
 # a torn file for the other to read.
 _CACHE = os.path.join(
@@ -27,8 +29,6 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 @pytest.fixture(scope="session")
 def make_env():
     """Cached env factory: ``make_env("FetchPush", backend="mujoco")`` returns one shared env."""
-    import envs
-
     cache: dict[tuple, object] = {}
 
     def _make(name: str, **config):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -109,3 +111,20 @@ def test_render_frame_is_not_blank(make_env):
     assert len(np.unique(frame.reshape(-1, 3), axis=0)) > 100
     # Different object/goal placements give different pictures.
     assert np.abs(frame.astype(int) - frame_other.astype(int)).mean() > 0.1
+
+
+def test_xla_cpu_defaults_respect_the_users_flags():
+    from envs.xla_cpu import FLAG, use_cpu_defaults
+
+    environ = {"XLA_FLAGS": "--xla_dump_to=/tmp/x"}
+    assert use_cpu_defaults(environ, "0.10.2") and environ["XLA_FLAGS"] == f"--xla_dump_to=/tmp/x {FLAG}"
+    assert not use_cpu_defaults(environ, "0.10.2")  # already there: added once
+    mine = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
+    assert not use_cpu_defaults(mine, "0.10.2") and mine["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
+    empty: dict[str, str] = {}
+    assert use_cpu_defaults(empty, "0.10.2") and empty["XLA_FLAGS"] == FLAG
+    # A jaxlib it was not measured on may not know the flag (XLA aborts on unknown flags).
+    other: dict[str, str] = {}
+    assert not use_cpu_defaults(other, "0.11.2") and "XLA_FLAGS" not in other
+    # This test process: conftest imports envs before JAX starts, so the flag is in force here.
+    assert FLAG in os.environ.get("XLA_FLAGS", "") or not use_cpu_defaults({}, None)
