@@ -258,6 +258,12 @@ class Trainer:
         attempt = _Attempt(logs, channel, eval_index, wall_before, started=time.time())
         restore_warnings = mujoco_warnings_to(self.run_dirs[0])
         try:
+            # The first chunk's training program is lowered before the first evaluation, whether the
+            # run is fresh or resumed: the persistent cache's key depends on what this process traced
+            # before it (a resumed run, which has no evaluation at step 0, otherwise missed the
+            # fresh run's entry and compiled again).
+            if int(progress.rounds) < self.total_rounds:
+                self._executable(self._chunk_rounds(progress), states, progress, logs)
             if attempt.eval_index == 0:
                 results = self._evaluate(states, 0)
                 for log, (success, returns) in zip(logs, results, strict=True):
@@ -338,12 +344,16 @@ class Trainer:
                 log.write("event", int(progress.env_steps), event="compiled", rounds=n, compile_s=seconds)
         return executables[n]
 
+    def _chunk_rounds(self, progress: Progress) -> int:
+        """Rounds of the next chunk: up to the next evaluation, or to the end of the run."""
+        return min(self.rounds_per_eval, self.total_rounds - int(progress.rounds))
+
     def _train_chunk(
         self, states: tuple, progress: Progress, logs: list[RunLogger]
     ) -> tuple[tuple, Progress, _Chunk]:
         """The rounds up to the next evaluation; their metrics on the host, after the non-finite
         checks (which stop the run before anything of the chunk is logged or saved)."""
-        n = min(self.rounds_per_eval, self.total_rounds - int(progress.rounds))
+        n = self._chunk_rounds(progress)
         run = self._executable(n, states, progress, logs)
         t0 = time.time()
         if self.startup_s is None:

@@ -498,6 +498,17 @@ def test_host_only_fields_leave_the_program_unchanged(tiny_run, tmp_path, monkey
     assert Program.shared((base,)) is not first.program
 
 
+def test_the_training_program_is_lowered_before_the_first_evaluation(tiny_run):
+    """Fresh or resumed, a run lowers its first chunk's program before anything else it traces:
+    the persistent cache key depends on what the process traced before, so a resume (no
+    evaluation at step 0) must lower in the fresh run's order to hit the fresh run's entry."""
+    run_dir, _ = tiny_run
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        rows = [json.loads(line) for line in f]
+    kinds = [r.get("event") if r["kind"] == "event" else r["kind"] for r in rows]
+    assert kinds.index("compiled") < kinds.index("eval") and rows[kinds.index("eval")]["env_steps"] == 0
+
+
 def test_deadline_stops_at_a_checkpoint_and_the_resumed_run_is_unchanged(tiny_run, tmp_path):
     """A deadline already passed: the run stops after its first chunk with a checkpoint there and
     no summary; resumed without one, every logged number equals the uninterrupted run's."""
