@@ -205,6 +205,9 @@ def main() -> None:
                     f"step, compile {row['compile_s']:.1f}s)",
                     flush=True,
                 )
+                # Written after every point, so a run cut by its time limit keeps what it measured.
+                payload["throughput"][task] = rows
+                write_result(args.out, "env_throughput", payload)
             if not warp:
                 break  # the graph mode means nothing to the other backends
         payload["throughput"][task] = rows

@@ -26,7 +26,7 @@ job() { # name min_s max_s command...
   if ((l < min)); then echo "[session] skip $name: ${l}s left, needs ${min}s"; return; fi
   ((max > l)) && max=$l
   echo "[session $(date +%T)] $name (up to ${max}s)"
-  timeout "$max" "$@" 2>&1 | grep -v -i -E "^(Warp|Module) |^   (CUDA|Devices|Kernel|\"c|/)|adroit" | tail -40
+  timeout "$max" "$@" 2>&1 | tee -a "$OUT/session.log" | grep -v -i -E "^(Warp|Module) |^   (CUDA|Devices|Kernel|\"c|/)|adroit" | tail -40
   echo "[session $(date +%T)] $name done after $((SECONDS - t0))s of the call"
 }
 n=${PUSH_N:-512}
