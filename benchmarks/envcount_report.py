@@ -18,7 +18,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np
 
-from mjx_vcf.runlog import read_evals
+from mjx_vcf.host.runlog import read_evals
 
 
 def main() -> None:

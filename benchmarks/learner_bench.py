@@ -39,10 +39,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.common import write_result
-from mjx_vcf import sac
-from mjx_vcf.config import TrainConfig
-from mjx_vcf.program import Program
-from mjx_vcf.replay import her, sampling
+from mjx_vcf.config.train import TrainConfig
+from mjx_vcf.learner import sac
+from mjx_vcf.learner.replay import her, sampling
+from mjx_vcf.program.program import Program
 
 
 def timed(fn: Any, arg: Any, repeats: int, chained: bool = False) -> tuple[float, float]:

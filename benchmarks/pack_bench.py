@@ -2,7 +2,7 @@
 
     python benchmarks/pack_bench.py --env FetchPush --methods her,per,oracle-cf --num-envs 64 --backend mjx
 
-For each method alone, then for all of them packed (mjx_vcf.program.Program of several configs:
+For each method alone, then for all of them packed (mjx_vcf.program.program.Program of several configs:
 one physics batch for every method's envs, the same numbers as the lone runs), it compiles the
 training and evaluation programs (timed) and times warm-up and learning rounds (train_bench's
 ``time_rounds``). It prints the compile time and round time of the set run method by method vs
@@ -25,8 +25,8 @@ import jax
 from benchmarks.common import write_result
 from benchmarks.train_bench import time_rounds
 from envs.tasks import TASKS
-from mjx_vcf.config import TrainConfig
-from mjx_vcf.program import Program
+from mjx_vcf.config.train import TrainConfig
+from mjx_vcf.program.program import Program
 
 
 def hlo_size(config: TrainConfig | list[TrainConfig]) -> dict:

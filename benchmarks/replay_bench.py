@@ -11,7 +11,7 @@ warm-up call; then the median (and quartiles) over repetitions, per step.
   PER / Semantic PER / VLM-RB samplers, and flashbax's prioritised-buffer sum tree (its
   ``stratified_sample`` + ``get_probability`` + the ``set_batch`` flashbax picks for the backend,
   IS weights normalised over the batch since it keeps no minimum).
-* ``share``: one SAC update (``mjx_vcf.sac``: 2x256 twin critic and actor, batch 256, obs 25 + goal
+* ``share``: one SAC update (``mjx_vcf.learner.sac``: 2x256 twin critic and actor, batch 256, obs 25 + goal
   3, action 4; or, where that package cannot be imported, a same-size stand-in, see
   ``--learner``) with HER relabelling, with each sampler; the share of a training step that the
   prioritised sampler costs is ``(t_kind - t_uniform) / t_kind``.
@@ -37,9 +37,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.common import block, machine, write_result
-from mjx_vcf.replay import buffer, her, sampling, sum_tree
-from mjx_vcf.replay.her_config import HERConfig
-from mjx_vcf.replay.sampler_config import SamplerConfig
+from mjx_vcf.config.her import HERConfig
+from mjx_vcf.config.sampler import SamplerConfig
+from mjx_vcf.learner.replay import buffer, her, sampling, sum_tree
 
 OBS, GOAL, ACTION = 25, 3, 4
 SAMPLERS = {
@@ -187,7 +187,7 @@ def flashbax_case(capacity: int, batch: int) -> tuple[Callable, Any, str] | None
 
 
 class Data(NamedTuple):
-    """One learner batch (the fields ``mjx_vcf.sac.Batch`` has)."""
+    """One learner batch (the fields ``mjx_vcf.learner.sac.Batch`` has)."""
 
     x: jax.Array  # [B, obs + goal]
     action: jax.Array  # [B, A]
@@ -197,9 +197,9 @@ class Data(NamedTuple):
 
 
 def project_learner(batch: int) -> tuple[Callable, Any, str]:
-    """``(update(learner, data, key) -> (learner, td_abs), learner, name)`` from ``mjx_vcf.sac``."""
-    from mjx_vcf import sac
-    from mjx_vcf.config import SACConfig
+    """``(update(learner, data, key) -> (learner, td_abs), learner, name)`` from ``mjx_vcf.learner.sac``."""
+    from mjx_vcf.config.train import SACConfig
+    from mjx_vcf.learner import sac
 
     config = dataclasses.replace(SACConfig(), batch_size=batch)
     nets = sac.make_nets(config, ACTION)
@@ -208,13 +208,13 @@ def project_learner(batch: int) -> tuple[Callable, Any, str]:
         learner, _, td_abs = sac.update(nets, learner, sac.Batch(*data), key, config)
         return learner, td_abs
 
-    return update, sac.init(nets, jax.random.key(0), OBS + GOAL, ACTION, config), "mjx_vcf.sac"
+    return update, sac.init(nets, jax.random.key(0), OBS + GOAL, ACTION, config), "mjx_vcf.learner.sac"
 
 
 def standin_learner(batch: int) -> tuple[Callable, Any, str]:
     """A timing stand-in of the same size as the project's SAC (twin 2x256 ReLU critics, 2x256
     tanh-Gaussian actor, Adam, gamma 0.98, Polyak 0.005, learned alpha), for machines where
-    ``mjx_vcf.sac`` cannot be imported (its package imports the VLM clients' dependencies)."""
+    ``mjx_vcf.learner.sac`` cannot be imported (its package imports the VLM clients' dependencies)."""
     import optax
 
     def dense(key, sizes):
@@ -275,7 +275,7 @@ def standin_learner(batch: int) -> tuple[Callable, Any, str]:
         target = jax.tree.map(lambda t, p: 0.995 * t + 0.005 * p, target, params["critic"])
         return (params, target, opt), td_abs
 
-    return update, learner, "stand-in (mjx_vcf.sac not importable here)"
+    return update, learner, "stand-in (mjx_vcf.learner.sac not importable here)"
 
 
 def make_learner(batch: int, which: str) -> tuple[Callable, Any, str]:
@@ -287,7 +287,7 @@ def make_learner(batch: int, which: str) -> tuple[Callable, Any, str]:
     except ImportError as err:
         if which == "project":
             raise
-        log(f"mjx_vcf.sac not importable ({err}); timing the same-size stand-in learner")
+        log(f"mjx_vcf.learner.sac not importable ({err}); timing the same-size stand-in learner")
         return standin_learner(batch)
 
 
@@ -352,7 +352,7 @@ def main() -> None:
         "--learner",
         choices=("auto", "project", "standin"),
         default="auto",
-        help="'share' learner: mjx_vcf.sac (auto: when importable) or the same-size stand-in",
+        help="'share' learner: mjx_vcf.learner.sac (auto: when importable) or the same-size stand-in",
     )
     args = parser.parse_args()
     sum_tree.UNROLL_LEVELS = {"auto": None, "rolled": False, "unrolled": True}[args.tree_loop]

@@ -1,12 +1,12 @@
-"""Scaling efficiency of training and verifier throughput from 1 to all devices (mjx_vcf.distributed).
+"""Scaling efficiency of training and verifier throughput from 1 to all devices (mjx_vcf.program.distributed).
 
     python benchmarks/scaling_bench.py --out benchmarks/results                 # every visible GPU
     python benchmarks/scaling_bench.py --devices 1,2,4,8 --seeds-per-device 3  # weak scaling (default)
     python benchmarks/scaling_bench.py --seeds 8                               # strong scaling
 
 For each device count d it builds the sharded training program (the seed axis split over the first
-d devices, :class:`mjx_vcf.program.Program` with a mesh) and the sharded verifier
-(:class:`mjx_vcf.distributed.ShardedVerifier`), compiles them, then times whole calls:
+d devices, :class:`mjx_vcf.program.program.Program` with a mesh) and the sharded verifier
+(:class:`mjx_vcf.program.distributed.ShardedVerifier`), compiles them, then times whole calls:
 
 * training: ``run_rounds`` chunks with learning on (UTD from the config), env steps of the *real*
   seeds per second (dummy padding seeds are not counted);
@@ -38,9 +38,10 @@ import jax
 
 import envs
 from benchmarks.common import block, write_result
-from mjx_vcf import distributed, verifier
-from mjx_vcf.config import TrainConfig
-from mjx_vcf.program import Program
+from mjx_vcf.channels import verifier
+from mjx_vcf.config.train import TrainConfig
+from mjx_vcf.program import distributed
+from mjx_vcf.program.program import Program
 
 
 def forced_host_devices() -> int:

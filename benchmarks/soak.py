@@ -63,7 +63,7 @@ KILL_KINDS = ("random", "kill_ckpt_write", "kill_ckpt_commit", "kill_ckpt_meta")
 
 
 def _config(args: argparse.Namespace, run_dir: Path, method: str = "her", **overrides: Any):
-    from mjx_vcf.config import TrainConfig
+    from mjx_vcf.config.train import TrainConfig
 
     fields = {
         "env": args.env,

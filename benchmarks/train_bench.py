@@ -25,8 +25,8 @@ import jax
 import numpy as np
 
 from benchmarks.common import write_result
-from mjx_vcf.config import TrainConfig
-from mjx_vcf.program import Program
+from mjx_vcf.config.train import TrainConfig
+from mjx_vcf.program.program import Program
 
 
 def time_rounds(
@@ -36,7 +36,7 @@ def time_rounds(
     is still in the uniform-random warm-up (physics + acting + insertion, no updates), rounds
     2..rounds+1 learn at the config's UTD. One executable serves all of them: the warm-up/learning
     switch is a traced ``lax.cond``, so the learning rounds cost no extra compile. A list of
-    configs is timed as one packed Program (mjx_vcf.program.Program); the evaluation program's
+    configs is timed as one packed Program (mjx_vcf.program.program.Program); the evaluation program's
     compile is timed too (``eval_compile_s``). ``compile_only``: return after compiling."""
     configs = config if isinstance(config, list) else [config]
     program = Program(configs)

@@ -25,7 +25,7 @@ import numpy as np
 import envs
 from benchmarks.common import block, write_result
 from envs.physics import fetch_control
-from mjx_vcf import verifier
+from mjx_vcf.channels import verifier
 
 HORIZON = 50
 

@@ -35,7 +35,7 @@ import numpy as np
 import envs
 from benchmarks.common import machine, machine_tag
 from envs.scripted import rollout, scripted_policy
-from mjx_vcf.experiments.stats import wilson_interval as wilson
+from mjx_vcf.experiments.report.stats import wilson_interval as wilson
 
 
 def closed_loop(env, keys: jax.Array, horizon: int):

@@ -50,8 +50,8 @@ def child(tasks: list[str], batches: list[int], repeats: int) -> dict[str, Any]:
     import jax.numpy as jnp
 
     import envs
-    from mjx_vcf import sac
-    from mjx_vcf.config import SACConfig
+    from mjx_vcf.config.train import SACConfig
+    from mjx_vcf.learner import sac
 
     jax.config.update("jax_enable_compilation_cache", False)  # every compile is timed cold
     rows = []

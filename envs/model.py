@@ -13,7 +13,7 @@ Two collision models:
   1. Robot link meshes become visual-only (``contype = conaffinity = 0``, margin 0). In
      gymnasium's Fetch the contacts that actually occur are floor-base, table-object,
      finger-table, finger-object and floor-object (counted over random and scripted episodes by
-     ``python -m mjx_vcf.experiments.parity FetchPush --contacts``); link-link self contacts and
+     ``python -m mjx_vcf.experiments.parity.suite FetchPush --contacts``); link-link self contacts and
      palm contacts are rare. The finger boxes, the object, the table and the floor keep their
      original geometry.
   2. A thin box under the base that collides with the floor only (bit 2 of

@@ -10,7 +10,7 @@ phase of a finite-state machine and a step timer), so it jits, vmaps and runs in
 
 :func:`rollout` scans a policy through an env; :class:`GymnasiumController` runs the very same
 jitted ``act`` on the numpy observations of a gymnasium-robotics env (that is how
-``mjx_vcf/experiments/parity.py`` compares success rates without writing the controller twice).
+``mjx_vcf/experiments/parity/suite.py`` compares success rates without writing the controller twice).
 
 Controllers only read what the policy could see (the observation dict; layout of
 ``FetchEnv.observe``), never the physics state. Positions are targets for the grip site: with

@@ -1,7 +1,7 @@
 """Per-task constants of the four Fetch tasks, copied from gymnasium-robotics 1.4.2 (`Fetch*-v4`).
 
 Every number here is the value the corresponding `MujocoFetch*Env.__init__` passes to
-`MujocoFetchEnv`; `mjx_vcf/experiments/parity.py` checks them against the installed package at run
+`MujocoFetchEnv`; `mjx_vcf/experiments/parity/suite.py` checks them against the installed package at run
 time, so a drift between this table and gymnasium-robotics is a test failure, not a silent change.
 """
 

@@ -1,4 +1,4 @@
-# The paper's reported numbers that RESULTS.md puts beside ours (mjx_vcf.experiments.paper.compare_reference).
+# The paper's reported numbers that RESULTS.md puts beside ours (mjx_vcf.experiments.report.paper.compare_reference).
 # Source: the paper ("VLM-Verified Counterfactual Hindsight for Sparse-Reward
 # Manipulation"). `wording` quotes the paper; `horizon` is the training budget the paper states for
 # that number (Figure 1's caption: Uniform and PER at 3M, HER at 250k, vlm_cf and verified_cf at
@@ -50,7 +50,7 @@ results:
     seeds: 3
     wording: "Across all three Fetch envs, verified-CF averages 0.61 and VLM-CF averages 0.62"
 # The paper's stated differences between two methods on one env, each at its stated horizon
-# (mjx_vcf.experiments.paper.compare_difference): `difference` = method@horizon minus
+# (mjx_vcf.experiments.report.paper.compare_difference): `difference` = method@horizon minus
 # baseline@baseline_horizon (baseline_horizon defaults to horizon).
 differences:
   - id: verified-cf-minus-her-slide

@@ -17,10 +17,10 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-from mjx_vcf import compile_cache
-from mjx_vcf.config import TrainConfig, apply_overrides
+from mjx_vcf.config.train import TrainConfig, apply_overrides
 from mjx_vcf.errors import PREFIX, ConfigError, OneLineParser, UserError, check_output_dir, parse_set
-from mjx_vcf.runlog import clear_logs, write_text_atomic
+from mjx_vcf.host import compile_cache
+from mjx_vcf.host.runlog import clear_logs, write_text_atomic
 
 TRAIN_FLAGS = (
     ("env", "env"),
@@ -107,7 +107,7 @@ def _claim_run_dir(run_dir: str, overwrite: bool) -> None:
     (which would then win at ``eval`` and ``--resume``), so a directory that already holds files is
     refused: its run is resumed with ``--resume``, replaced with ``--overwrite`` (which deletes
     only what a run writes: config, logs, checkpoints), or another directory is chosen."""
-    from mjx_vcf import checkpoint
+    from mjx_vcf.host import checkpoint
 
     check_output_dir(run_dir, "--out")
     if not os.path.isdir(run_dir) or not os.listdir(run_dir):
@@ -146,7 +146,7 @@ def _trainer(config: TrainConfig, run_dir: str, args: argparse.Namespace) -> Any
     """The run's Trainer. JAX is first imported here, after the config and the run directory have
     passed their checks, so that a user error never waits for it; the persistent compilation cache
     is on before anything compiles."""
-    from mjx_vcf.train import Trainer
+    from mjx_vcf.host.trainer import Trainer
 
     cache = compile_cache.enable(args.compile_cache)
     trainer = Trainer(config, run_dir)
@@ -208,7 +208,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_vlm(args: argparse.Namespace) -> int:
-    from mjx_vcf.experiments import vlm_probe
+    from mjx_vcf.experiments.probe import vlm_probe
 
     return int(vlm_probe.main(args.args) or 0)
 
@@ -243,8 +243,8 @@ def _restore(run_dir: str, check: Callable[[Any], None] | None = None):
     compiled or restored (argument checks that need the env)."""
     import jax
 
-    from mjx_vcf import checkpoint
-    from mjx_vcf.program import Program
+    from mjx_vcf.host import checkpoint
+    from mjx_vcf.program.program import Program
 
     config = _load_run(run_dir)
     program = Program((config,))
@@ -282,7 +282,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_rollout(args: argparse.Namespace) -> int:
-    from mjx_vcf.rollout import camera_names, render_policy_episode, video_problem
+    from mjx_vcf.host.rollout import camera_names, render_policy_episode, video_problem
 
     problem = video_problem(args.video)
     if problem:
@@ -326,7 +326,7 @@ def _add_compile_cache(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from mjx_vcf.config import METHODS
+    from mjx_vcf.config.train import METHODS
 
     parser = OneLineParser(prog="mjx-vcf", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -426,7 +426,7 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as e:
         # A diverged run (non-finite values) is no bug either: one line, status 3. Only a run that
         # imported the trainer can raise it, so --help and config errors stay free of JAX imports.
-        health = sys.modules.get("mjx_vcf.health")
+        health = sys.modules.get("mjx_vcf.program.health")
         if health is None or not isinstance(e, health.TrainingDiverged):
             raise
         print(f"{PREFIX}training diverged: {e}", file=sys.stderr)

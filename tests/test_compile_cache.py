@@ -1,4 +1,4 @@
-"""The persistent compilation cache a training run turns on (mjx_vcf.compile_cache)."""
+"""The persistent compilation cache a training run turns on (mjx_vcf.host.compile_cache)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import subprocess
 import sys
 import textwrap
 
-from mjx_vcf import compile_cache
+from mjx_vcf.host import compile_cache
 
 
 def test_choose_order(monkeypatch, tmp_path):
@@ -31,7 +31,7 @@ _CHILD = textwrap.dedent(
     import sys
     import jax, jax.numpy as jnp
     from jax import monitoring
-    from mjx_vcf import compile_cache
+    from mjx_vcf.host import compile_cache
     hits = []
     monitoring.register_event_listener(lambda name, **kw: hits.append(name))
     print("dir", compile_cache.enable(sys.argv[1]))

@@ -1,4 +1,4 @@
-"""Sharding the seed axis and the verifier over devices (mjx_vcf.distributed), checked on CPU.
+"""Sharding the seed axis and the verifier over devices (mjx_vcf.program.distributed), checked on CPU.
 
 The multi-device checks run in a subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=4``
 (the flag must be set before JAX starts, and this test session's JAX already has one device). The
@@ -56,7 +56,7 @@ def _worker(check: str, out_dir: str, timeout: float = 240) -> dict[str, Any]:
 def test_seed_layout_padding_keeps_real_seeds_keys():
     import jax
 
-    from mjx_vcf.distributed import SeedLayout, padded_size
+    from mjx_vcf.program.distributed import SeedLayout, padded_size
 
     plain = SeedLayout((7, 3, 11))
     assert plain.size == 3 and plain.n_dummy == 0 and plain.all_seeds == (7, 3, 11)
@@ -80,9 +80,9 @@ def test_seed_layout_padding_keeps_real_seeds_keys():
 def test_devices_config_and_mesh_errors_are_clear():
     import jax
 
-    from mjx_vcf.config import ConfigError, TrainConfig
-    from mjx_vcf.distributed import make_mesh
-    from mjx_vcf.program import Program
+    from mjx_vcf.config.train import ConfigError, TrainConfig
+    from mjx_vcf.program.distributed import make_mesh
+    from mjx_vcf.program.program import Program
 
     with pytest.raises(ConfigError, match="devices must be None"):
         TrainConfig.for_method("her", devices=-2).validate()
@@ -161,8 +161,8 @@ def _train_check(out_dir: str) -> dict[str, Any]:
 
     import jax
 
-    from mjx_vcf import checkpoint
-    from mjx_vcf.train import Trainer
+    from mjx_vcf.host import checkpoint
+    from mjx_vcf.host.trainer import Trainer
 
     sys.path.insert(0, HERE)
     from test_train import tiny_config
@@ -235,8 +235,8 @@ def _verify_check(out_dir: str) -> dict[str, Any]:
     import jax.numpy as jnp
 
     import envs
-    from mjx_vcf import verifier
-    from mjx_vcf.distributed import ShardedVerifier, make_mesh
+    from mjx_vcf.channels import verifier
+    from mjx_vcf.program.distributed import ShardedVerifier, make_mesh
 
     env = envs.make("FetchReach", backend="mujoco")
     e, p, h = 3, 2, 50

@@ -16,18 +16,18 @@ import numpy as np
 import pytest
 import yaml
 
-from mjx_vcf import runlog
 from mjx_vcf.cli import main
-from mjx_vcf.config import ConfigError
-from mjx_vcf.experiments import cell_results as cell_results_mod
-from mjx_vcf.experiments import cells as cells_mod
-from mjx_vcf.experiments import channels as channels_mod
-from mjx_vcf.experiments import layout as layout_mod
-from mjx_vcf.experiments import paper as paper_mod
-from mjx_vcf.experiments import spec as spec_mod
-from mjx_vcf.experiments import stats as stats_mod
-from mjx_vcf.experiments import table1 as table1_mod
-from mjx_vcf.experiments import workers as workers_mod
+from mjx_vcf.config.train import ConfigError
+from mjx_vcf.experiments.grid import cells as cells_mod
+from mjx_vcf.experiments.grid import layout as layout_mod
+from mjx_vcf.experiments.grid import spec as spec_mod
+from mjx_vcf.experiments.grid import workers as workers_mod
+from mjx_vcf.experiments.probe import table1 as table1_mod
+from mjx_vcf.experiments.report import cell_results as cell_results_mod
+from mjx_vcf.experiments.report import channels as channels_mod
+from mjx_vcf.experiments.report import paper as paper_mod
+from mjx_vcf.experiments.report import stats as stats_mod
+from mjx_vcf.host import runlog
 
 # The trainer settings of tests/test_train.py's tiny run: the same compiled programs (shared through
 # the persistent compilation cache in conftest.py), so this file adds little compile time.
@@ -246,7 +246,7 @@ def test_second_invocation_skips_finished_cells(tiny_grid, monkeypatch, capsys):
     def no_training(*args, **kwargs):
         raise AssertionError("a finished cell was trained again")
 
-    monkeypatch.setattr("mjx_vcf.train.Trainer.__init__", no_training)
+    monkeypatch.setattr("mjx_vcf.host.trainer.Trainer.__init__", no_training)
     assert main(["grid", spec, "--out", out, "--quiet", "--no-report"]) == 0
     text = capsys.readouterr().out
     assert "0 to train, 2 done" in text and text.count("-> skipped") == 3
@@ -308,7 +308,7 @@ def test_report_rebuilds_everything_from_stored_numbers(tiny_grid, tmp_path, mon
     def refuse(*args, **kwargs):
         raise AssertionError("the report must not build a training program")
 
-    monkeypatch.setattr("mjx_vcf.program.Program.__init__", refuse)
+    monkeypatch.setattr("mjx_vcf.program.program.Program.__init__", refuse)
     assert main(["report", copy]) == 0
     for name in ("RESULTS.md", "cells.csv", "summary.json", "fig1.png", "fig1.pdf", "learning_curves.png"):
         assert os.path.exists(os.path.join(copy, name)), name
@@ -502,7 +502,7 @@ def test_welch_difference_matches_scipy():
 
 
 def test_differences_from_her_and_the_papers_differences():
-    from mjx_vcf.experiments import differences as diff_mod
+    from mjx_vcf.experiments.report import differences as diff_mod
 
     grid = {"envs": ["FetchPush", "FetchPickAndPlace"], "methods": ["her", "geometric-cf", "per"]}
     results = [
@@ -545,7 +545,7 @@ def test_differences_from_her_and_the_papers_differences():
 
 
 def test_figure1_marks_the_papers_values(tmp_path, monkeypatch):
-    from mjx_vcf.experiments import figures as figures_mod
+    from mjx_vcf.experiments.report import figures as figures_mod
 
     drawn = []
     monkeypatch.setattr(figures_mod, "save_figure", lambda fig, stem: drawn.append(fig) or [stem])
@@ -591,7 +591,7 @@ def _probe_run(root, name: str, variant: str, provider: str, model: str, dists, 
 
 
 def test_table1_from_probe_outputs_with_fisher(tmp_path):
-    from mjx_vcf.experiments import vlm_probe
+    from mjx_vcf.experiments.probe import vlm_probe
 
     _probe_run(
         tmp_path,
@@ -715,7 +715,7 @@ def test_time_limit_reaches_the_trainer_and_a_stopped_cell_stays_partial(
         self.stopped_at_deadline = True
         return {"env_steps_per_seed": 1234, "stopped_at_deadline": True}
 
-    monkeypatch.setattr("mjx_vcf.train.Trainer.run", stopped_run)
+    monkeypatch.setattr("mjx_vcf.host.trainer.Trainer.run", stopped_run)
     t0 = time.time()
     args = [
         "grid",

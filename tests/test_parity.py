@@ -1,5 +1,5 @@
 """Parity of our Fetch envs with the real gymnasium-robotics ``Fetch*-v4`` (small versions of the
-sections of ``python -m mjx_vcf.experiments.parity``; PARITY.md has the full-size numbers)."""
+sections of ``python -m mjx_vcf.experiments.parity.suite``; PARITY.md has the full-size numbers)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,11 @@ import numpy as np
 import pytest
 
 from envs.tasks import TASKS
-from mjx_vcf.experiments import parity, parity_gym, parity_replay, parity_text, stats
+from mjx_vcf.experiments.parity import gym as parity_gym
+from mjx_vcf.experiments.parity import replay as parity_replay
+from mjx_vcf.experiments.parity import suite as parity
+from mjx_vcf.experiments.parity import text as parity_text
+from mjx_vcf.experiments.report import stats
 
 TASK_NAMES = list(TASKS)
 

@@ -17,7 +17,8 @@ from envs.scripted import (
     slide_displacement,
 )
 from envs.tasks import TASKS
-from mjx_vcf.experiments import parity_gym, parity_replay
+from mjx_vcf.experiments.parity import gym as parity_gym
+from mjx_vcf.experiments.parity import replay as parity_replay
 
 # Final-step success over 20 episodes of our mujoco-trimmed env (PARITY.md: Reach, Push and
 # PickAndPlace ~100%, Slide ~35-45% over 100 episodes).

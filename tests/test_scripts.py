@@ -35,7 +35,7 @@ def test_documented_gpu_session_parts_exist():
 def test_documented_fig1_units_name_runnable_cells():
     """Every FIG1_ONLY unit in the docs selects cells of experiments/fig1_500k.yaml that need no VLM,
     and the units together cover all of them (none is left out of the plan, none runs twice)."""
-    from mjx_vcf.experiments import cells, spec
+    from mjx_vcf.experiments.grid import cells, spec
 
     plan = cells.plan(spec.load_spec(os.path.join(ROOT, "experiments", "fig1_500k.yaml")))
     runnable = {(c.env, c.method) for c in plan if c.runnable}

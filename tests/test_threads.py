@@ -108,7 +108,7 @@ def test_chunking_keeps_small_batches_on_few_threads(make_env):
 
 def test_thread_count_config():
     import envs
-    from mjx_vcf.config import ConfigError, TrainConfig
+    from mjx_vcf.config.train import ConfigError, TrainConfig
 
     assert envs.make("FetchReach", backend="mujoco").physics.threads == available_cores()
     assert envs.make("FetchReach", backend="mujoco", threads=1).physics._executor is None
@@ -122,8 +122,8 @@ def test_thread_count_config():
 def test_thread_count_is_not_part_of_a_cells_identity():
     """A grid cell trained with one thread count is the same cell with another (or with a
     config.json written before the field existed)."""
-    from mjx_vcf.config import TrainConfig
-    from mjx_vcf.experiments.layout import config_hash
+    from mjx_vcf.config.train import TrainConfig
+    from mjx_vcf.experiments.grid.layout import config_hash
 
     base = TrainConfig().to_dict()
     old = {k: v for k, v in base.items() if k != "threads"}

@@ -13,11 +13,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_vcf import normalizer, sac
-from mjx_vcf.config import ConfigError, SACConfig, TrainConfig
-from mjx_vcf.networks import sample_action
-from mjx_vcf.replay import buffer, her
-from mjx_vcf.replay.her_config import HERConfig
+from mjx_vcf.config.her import HERConfig
+from mjx_vcf.config.train import ConfigError, SACConfig, TrainConfig
+from mjx_vcf.learner import normalizer, sac
+from mjx_vcf.learner.networks import sample_action
+from mjx_vcf.learner.replay import buffer, her
 
 T = 50
 
@@ -260,7 +260,7 @@ def tiny_config(out_dir: str, **overrides) -> TrainConfig:
 
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
-    from mjx_vcf.train import Trainer
+    from mjx_vcf.host.trainer import Trainer
 
     run_dir = str(tmp_path_factory.mktemp("tiny_run"))
     summary = Trainer(tiny_config(run_dir), run_dir).run()
@@ -309,7 +309,7 @@ def test_tiny_training_runs_with_finite_losses(tiny_run):
 
 
 def test_checkpoint_resume_reproduces_the_uninterrupted_run(tiny_run, tmp_path):
-    from mjx_vcf.train import Trainer
+    from mjx_vcf.host.trainer import Trainer
 
     full_dir, _ = tiny_run
     part_dir = str(tmp_path / "part")
@@ -330,7 +330,7 @@ def test_resume_with_another_thread_count_reproduces_the_uninterrupted_run(tiny_
     """The first half on one thread, the resumed half with the env batch split three ways: every
     logged number equals the uninterrupted run's (which ran on the default thread count)."""
     from envs.physics import MujocoPhysics
-    from mjx_vcf.train import Trainer
+    from mjx_vcf.host.trainer import Trainer
 
     monkeypatch.setattr(MujocoPhysics, "min_chunk", 1)  # split even these 4- and 8-env batches
     full_dir, _ = tiny_run
@@ -358,7 +358,7 @@ def tiny_method_config(method: str, out_dir: str, dotted: dict | None = None, **
 
 
 def _cf_rows(run_dir: str) -> list[tuple]:
-    from mjx_vcf.runlog import metrics_rows
+    from mjx_vcf.host.runlog import metrics_rows
 
     return [
         (r["env_steps"], tuple(r["cf_proposals"]), tuple(r["cf_accepted"]))
@@ -372,7 +372,7 @@ def packed_runs(tiny_run, tmp_path_factory):
     """her (the tiny run's config), oracle-cf and geometric-cf (snapshots in two groups only;
     closed- and open-loop candidates verified in one shared rollout), each alone and all three
     packed. (A PER run with another seed count is packed in the checkpoint test below.)"""
-    from mjx_vcf.train import Trainer
+    from mjx_vcf.host.trainer import Trainer
 
     root = tmp_path_factory.mktemp("packed")
     configs = {
@@ -409,7 +409,7 @@ def test_packed_checkpoints_are_single_run_checkpoints(tiny_run, tmp_path):
     """A pack stopped at 400 steps: one of its runs resumes alone, then the pack resumes from the
     newest round both runs have (the lone run is already further) -- and every number equals the
     uninterrupted single runs'."""
-    from mjx_vcf.train import Trainer
+    from mjx_vcf.host.trainer import Trainer
 
     her_dir, per_dir = str(tmp_path / "her"), str(tmp_path / "per")
     her400, per400 = (
@@ -433,8 +433,8 @@ def test_packed_checkpoints_are_single_run_checkpoints(tiny_run, tmp_path):
 
 
 def test_unpackable_runs_are_refused_clearly(tmp_path):
-    from mjx_vcf.program import Program
-    from mjx_vcf.train import Trainer
+    from mjx_vcf.host.trainer import Trainer
+    from mjx_vcf.program.program import Program
 
     a = tiny_config(str(tmp_path / "a"))
     with pytest.raises(ConfigError, match="differ in num_envs"):
@@ -446,8 +446,8 @@ def test_unpackable_runs_are_refused_clearly(tmp_path):
 def test_resumed_states_lower_to_the_fresh_program(tiny_run):
     """A resumed run must hit the compiled program (and the persistent compilation cache) of a fresh
     one: restored arrays and fresh states lower to the same training program."""
-    from mjx_vcf import checkpoint
-    from mjx_vcf.program import Program, committed
+    from mjx_vcf.host import checkpoint
+    from mjx_vcf.program.program import Program, committed
 
     run_dir, _ = tiny_run
     with open(os.path.join(run_dir, "config.json")) as f:
@@ -464,8 +464,8 @@ def test_resumed_states_lower_to_the_fresh_program(tiny_run):
 def test_host_only_fields_leave_the_program_unchanged(tiny_run, tmp_path, monkeypatch):
     """Runs that differ only in the host loop's fields lower to one training program (so a process
     may share it: Program.shared); a device-side field makes a new one."""
-    from mjx_vcf.program import HOST_ONLY_FIELDS, Program, committed
-    from mjx_vcf.train import Trainer
+    from mjx_vcf.host.trainer import Trainer
+    from mjx_vcf.program.program import HOST_ONLY_FIELDS, Program, committed
 
     def lowered(config):
         program = Program((config,))
@@ -512,8 +512,8 @@ def test_the_training_program_is_lowered_before_the_first_evaluation(tiny_run):
 def test_deadline_stops_at_a_checkpoint_and_the_resumed_run_is_unchanged(tiny_run, tmp_path):
     """A deadline already passed: the run stops after its first chunk with a checkpoint there and
     no summary; resumed without one, every logged number equals the uninterrupted run's."""
-    from mjx_vcf import checkpoint
-    from mjx_vcf.train import Trainer
+    from mjx_vcf.host import checkpoint
+    from mjx_vcf.host.trainer import Trainer
 
     full_dir, _ = tiny_run
     part_dir = str(tmp_path / "part")

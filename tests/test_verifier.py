@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from envs import scripted
-from mjx_vcf import counterfactual, verifier
-from mjx_vcf.cf_config import CFConfig
-from mjx_vcf.replay import buffer, her
-from mjx_vcf.replay.her_config import HERConfig
+from mjx_vcf.channels import counterfactual, verifier
+from mjx_vcf.config.counterfactual import CFConfig
+from mjx_vcf.config.her import HERConfig
+from mjx_vcf.learner.replay import buffer, her
 
 E = 4
 

@@ -19,8 +19,8 @@ def _last_train_record(run_dir: str) -> dict:
 
 @pytest.mark.parametrize("method", ["verified-cf", "vlm-cf"])
 def test_host_channel_feeds_the_buffer(tmp_path, method):
-    from mjx_vcf.config import TrainConfig
-    from mjx_vcf.train import Trainer
+    from mjx_vcf.config.train import TrainConfig
+    from mjx_vcf.host.trainer import Trainer
 
     run_dir = str(tmp_path / method)
     base = tiny_config(run_dir, env="FetchPush", total_steps=800)

@@ -84,7 +84,7 @@ def test_warp_backend_config_errors():
 
 def test_a_physics_overflow_stops_training_before_saving():
     """The trainer's health check refuses a round whose warp physics overflowed."""
-    from mjx_vcf.health import TrainingDiverged, check_health
+    from mjx_vcf.program.health import TrainingDiverged, check_health
 
     clean = {
         k: np.full((1, 2), -1) for k in ("observation", "reward", "critic_loss", "actor_loss", "alpha_loss")
@@ -95,8 +95,8 @@ def test_a_physics_overflow_stops_training_before_saving():
 
 
 def test_max_worlds_covers_every_batch_of_a_program():
-    from mjx_vcf.config import TrainConfig
-    from mjx_vcf.packing import max_worlds
+    from mjx_vcf.config.train import TrainConfig
+    from mjx_vcf.program.packing import max_worlds
 
     c = TrainConfig.for_method("oracle-cf", num_envs=8, eval_episodes=20, seeds=(1, 2, 3))
     assert max_worlds((c,)) == 3 * max(8, 20, 2 * c.cf.forks_per_round * c.cf.candidates)

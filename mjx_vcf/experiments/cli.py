@@ -13,10 +13,10 @@ import os
 import time
 from typing import Any
 
-from mjx_vcf import compile_cache
 from mjx_vcf.errors import UserError, check_output_dir, parse_set
-from mjx_vcf.experiments.report import build_report
-from mjx_vcf.experiments.spec import load_spec
+from mjx_vcf.experiments.grid.spec import load_spec
+from mjx_vcf.experiments.report.report import build_report
+from mjx_vcf.host import compile_cache
 
 
 def cmd_grid(args: argparse.Namespace) -> int:
@@ -53,9 +53,9 @@ def cmd_grid(args: argparse.Namespace) -> int:
     if deadline is not None:  # one absolute deadline for the whole grid, workers included
         worker_args += ["--deadline", repr(deadline)]
     # The runner brings the trainer and JAX, so it is imported only here, when a grid runs.
-    from mjx_vcf.experiments.runner import run_grid
+    from mjx_vcf.experiments.grid.runner import run_grid
 
-    return run_grid(
+    status = run_grid(
         spec,
         out_dir,
         only=args.only or (),
@@ -63,12 +63,17 @@ def cmd_grid(args: argparse.Namespace) -> int:
         shard_spec=args.shard,
         stop_after=args.stop_after,
         quiet=args.quiet,
-        report=not args.no_report,
         jobs=args.jobs,
         worker_args=worker_args,
         pack=args.pack,
         deadline=deadline,
     )
+    # The report is built here, not by the runner: the report reads the grid's files and never
+    # the other way round (experiments.report sits above experiments.grid).
+    if not args.no_report and not args.dry_run:
+        paths = build_report(out_dir)
+        print(f"[grid] report: {paths['results_md']}", flush=True)
+    return status
 
 
 def _add_grid(subparsers: Any) -> None:

@@ -9,9 +9,9 @@ Three subpackages, each importing only from the ones before it (see ``README.md`
   cassettes, pricing and the cost guard, secret redaction, ``make_provider``;
 * :mod:`mjx_vcf.vlm.runtime`: how the trainer spends calls: the call gate and the worker pool.
 
-:mod:`mjx_vcf.vlm.settings` is a run's ``vlm.*`` config and the provider names, free of JAX so
+:mod:`mjx_vcf.config.vlm` is a run's ``vlm.*`` config and the provider names, free of JAX so
 that config validation needs neither JAX nor a provider SDK.
 
 Nothing here runs inside the jitted training program; the geometric rules it runs on device live
-in :mod:`mjx_vcf.geometric`. Import names from the module that defines them.
+in :mod:`mjx_vcf.channels.geometric`. Import names from the module that defines them.
 """

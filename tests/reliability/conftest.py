@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from mjx_vcf.config import TrainConfig
+from mjx_vcf.config.train import TrainConfig
 from tests.reliability.harness import FAST_COMPILE, Launch, write_run_config
 from tests.test_train import tiny_config
 

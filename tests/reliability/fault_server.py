@@ -267,8 +267,8 @@ def train_through_faulty_api(
     import logging
     import os
 
-    from mjx_vcf import checkpoint
-    from mjx_vcf.train import Trainer
+    from mjx_vcf.host import checkpoint
+    from mjx_vcf.host.trainer import Trainer
 
     saved_env = {k: os.environ.get(k) for k in ("ANTHROPIC_API_KEY", "MJX_VCF_FAULT")}
     captured = io.StringIO()
@@ -313,7 +313,7 @@ def counterfactuals_accepted(replay: Any, env: Any) -> tuple[int, list[tuple[int
     """Re-verify every counterfactual episode stored in ``replay`` (leading seed axis) from its
     trajectory: the env's own sparse reward must fire at some step, as the verifier requires.
     Returns (how many were checked, [(seed, slot)] of those that fail)."""
-    from mjx_vcf.replay import buffer
+    from mjx_vcf.learner.replay import buffer
 
     checked, bad = 0, []
     for seed in range(np.asarray(replay.episode_id).shape[0]):

@@ -12,7 +12,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from mjx_vcf.config import TrainConfig
+from mjx_vcf.config.train import TrainConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -18,8 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.stats
 
-from mjx_vcf.replay import buffer, per, sampling, sum_tree
-from mjx_vcf.replay.sampler_config import SamplerConfig
+from mjx_vcf.config.sampler import SamplerConfig
+from mjx_vcf.learner.replay import buffer, per, sampling, sum_tree
 
 E, T = 16, 50  # 16 episodes of 50 steps: 800 leaves
 OBS, GOAL, ACT = 3, 2, 1

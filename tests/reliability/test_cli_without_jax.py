@@ -72,12 +72,12 @@ def test_invalid_values_are_named_together():
 def test_config_modules_import_no_jax():
     """The run config, every sub-config module, the replay package and the task registry."""
     modules = (
-        "mjx_vcf.config",
-        "mjx_vcf.cf_config",
-        "mjx_vcf.replay",
-        "mjx_vcf.replay.her_config",
-        "mjx_vcf.replay.sampler_config",
-        "mjx_vcf.vlm.settings",
+        "mjx_vcf.config.train",
+        "mjx_vcf.config.counterfactual",
+        "mjx_vcf.learner.replay",
+        "mjx_vcf.config.her",
+        "mjx_vcf.config.sampler",
+        "mjx_vcf.config.vlm",
         "envs",
         "envs.tasks",
     )

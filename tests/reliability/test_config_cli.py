@@ -130,7 +130,7 @@ def test_config_json_is_always_valid_json():
     """A non-finite value that got past validate() would be written as a bare NaN (not JSON)."""
     import dataclasses
 
-    from mjx_vcf.config import SACConfig, TrainConfig
+    from mjx_vcf.config.train import SACConfig, TrainConfig
 
     config = dataclasses.replace(TrainConfig(), sac=SACConfig(actor_lr=float("nan")))
     with pytest.raises(ValueError, match="not JSON compliant"):
@@ -145,7 +145,7 @@ def test_invalid_value_is_one_line_exit_2(case, capsys, monkeypatch):
 
 
 def test_api_key_present_passes_validation(monkeypatch):
-    from mjx_vcf.config import TrainConfig
+    from mjx_vcf.config.train import TrainConfig
 
     monkeypatch.setenv("ANTHROPIC_API_KEY", "sk-ant-test-0000000000")
     TrainConfig.for_method("verified-cf", **{"vlm.provider": "anthropic"}).validate()

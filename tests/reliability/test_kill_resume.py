@@ -4,7 +4,7 @@ partial checkpoint directories.
 The run is the real CLI (``python -m mjx_vcf train --resume RUN_DIR``) in a child process,
 launched four times on one run directory that starts as a kill after orbax's commit of the first
 checkpoint leaves it: stopped by an injected NaN observation; killed while orbax writes (the
-test-only ``MJX_VCF_FAULT`` hooks of mjx_vcf.faults); killed at a random moment; run to the end.
+test-only ``MJX_VCF_FAULT`` hooks of mjx_vcf.program.faults); killed at a random moment; run to the end.
 Each launch resumes the previous one. The run must complete, its final checkpoint must be valid,
 no stop may cost more than one checkpoint interval, and on CPU every logged number must equal an
 uninterrupted run's. The commit and meta kill points themselves are exercised on a small tree.
@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_vcf import checkpoint
+from mjx_vcf.host import checkpoint
 from tests.reliability.conftest import rel_config
 from tests.reliability.harness import (
     FAST_COMPILE,
@@ -46,7 +46,7 @@ def _checkpoint_dir(run_dir: Path) -> Path:
 
 
 def _abstract(config):
-    from mjx_vcf.program import Program
+    from mjx_vcf.program.program import Program
 
     program = Program((config,))
     (states,), progress = program.init_states(program.seed_keys())
@@ -207,7 +207,7 @@ def test_every_checkpoint_corrupt_is_a_clear_error(reference_run, abstract_tree,
 CHILD_SAVE = """
 import sys
 import jax.numpy as jnp
-from mjx_vcf import checkpoint
+from mjx_vcf.host import checkpoint
 tree = {"w": jnp.arange(1000.0), "n": jnp.int32(7)}
 for step in (2, 4):
     checkpoint.save(sys.argv[1], step, tree, {"env_steps": step * 100}, keep=1)
@@ -250,7 +250,7 @@ def test_kill_hooks_keep_the_previous_checkpoint_even_with_keep_1(phase, tmp_pat
 def test_resume_drops_a_log_line_torn_by_a_kill(tmp_path):
     """A kill in the middle of a metrics write leaves half a JSON line (and half a CSV row): the
     resume's truncation drops it instead of failing to parse it."""
-    from mjx_vcf.runlog import RunLogger
+    from mjx_vcf.host.runlog import RunLogger
 
     log = RunLogger(str(tmp_path), [1, 2], tensorboard=False, progress=False)
     log.eval(100, np.array([0.5, 0.25]), np.array([-10.0, -20.0]), 1.0)

@@ -13,7 +13,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import pytest
 
-from mjx_vcf import checkpoint
+from mjx_vcf.host import checkpoint
 from tests.reliability.harness import child_env
 from tests.reliability.test_run_dir import TINY_TRAIN
 from tests.reliability.test_vlm_auth import KEY, ErrorServer
@@ -23,7 +23,7 @@ from tests.reliability.test_vlm_auth import KEY, ErrorServer
 CHILD_FALLBACK = """
 import sys, pathlib
 import jax.numpy as jnp
-from mjx_vcf import checkpoint
+from mjx_vcf.host import checkpoint
 run = sys.argv[1]
 tree = {f"w{i}": jnp.arange(1000.0) + i for i in range(200)}
 for step in (2, 4):
@@ -85,7 +85,7 @@ def test_ctrl_c_in_train_is_one_line_with_the_resume_command(tmp_path: Path, cap
         Path(self.run_dir, "config.json").write_text(self.config.to_json())
         raise KeyboardInterrupt
 
-    monkeypatch.setattr("mjx_vcf.train.Trainer.run", interrupted_once_started)
+    monkeypatch.setattr("mjx_vcf.host.trainer.Trainer.run", interrupted_once_started)
     run_dir = str(tmp_path / "my run")
     assert main([*TINY_TRAIN, "--out", run_dir]) == 130
     resume = f"mjx-vcf train --resume {shlex.quote(run_dir)}"
@@ -98,7 +98,7 @@ def test_ctrl_c_in_train_is_one_line_with_the_resume_command(tmp_path: Path, cap
     def interrupted_while_building(self, *args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr("mjx_vcf.train.Trainer.__init__", interrupted_while_building)
+    monkeypatch.setattr("mjx_vcf.host.trainer.Trainer.__init__", interrupted_while_building)
     fresh = str(tmp_path / "fresh")
     assert main([*TINY_TRAIN, "--out", fresh]) == 130
     assert capsys.readouterr().err.splitlines() == [

@@ -1,6 +1,6 @@
 """NaN / inf injected into observations, rewards, losses and priorities inside the jitted program.
 
-Faults come from ``MJX_VCF_FAULT`` (mjx_vcf.faults), a static flag of the compiled program.
+Faults come from ``MJX_VCF_FAULT`` (mjx_vcf.program.faults), a static flag of the compiled program.
 Observations, rewards and losses stop the run at the env step where the value appeared, naming
 the source, before anything is saved, so the last good checkpoint is what a resume would use.
 Priorities have a documented guard instead: an unusable |TD| gets the insertion priority and is
@@ -18,10 +18,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_vcf import checkpoint, faults
-from mjx_vcf.config import ConfigError
-from mjx_vcf.replay import buffer, per, sampling, sum_tree
-from mjx_vcf.replay.sampler_config import SamplerConfig
+from mjx_vcf.config.sampler import SamplerConfig
+from mjx_vcf.config.train import ConfigError
+from mjx_vcf.host import checkpoint
+from mjx_vcf.learner.replay import buffer, per, sampling, sum_tree
+from mjx_vcf.program import faults
 from tests.reliability.conftest import rel_config
 
 # -- the fault mechanism ------------------------------------------------------------------------------
@@ -54,7 +55,7 @@ def test_no_fault_compiles_the_same_program():
 
 
 def test_health_report_names_the_earliest_and_most_upstream_source():
-    from mjx_vcf.health import TrainingDiverged, check_health
+    from mjx_vcf.program.health import TrainingDiverged, check_health
 
     none = np.full((2, 2), -1)
     health = {k: none for k in ("observation", "reward", "critic_loss", "actor_loss", "alpha_loss")}
@@ -77,8 +78,8 @@ def test_health_report_names_the_earliest_and_most_upstream_source():
 
 @pytest.mark.parametrize(("fault", "source"), [("nan_reward@250", "reward"), ("inf_loss@250", "critic_loss")])
 def test_nonfinite_reward_or_loss_stops_at_its_step(fault, source, tmp_path, monkeypatch):
-    from mjx_vcf.health import TrainingDiverged
-    from mjx_vcf.train import Trainer
+    from mjx_vcf.host.trainer import Trainer
+    from mjx_vcf.program.health import TrainingDiverged
 
     monkeypatch.setenv("MJX_VCF_FAULT", fault)
     monkeypatch.chdir(tmp_path)  # NaN physics makes MuJoCo write MUJOCO_LOG.TXT into the cwd

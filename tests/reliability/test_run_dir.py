@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from mjx_vcf.runlog import read_evals
+from mjx_vcf.host.runlog import read_evals
 
 # The tiny CPU run through the CLI: one seed, two evaluations, one checkpoint.
 TINY_TRAIN = [
@@ -83,8 +83,8 @@ def test_train_refuses_a_directory_holding_another_run(tmp_path, capsys):
 
 
 def test_overwrite_replaces_the_old_run_entirely(tmp_path, capsys):
-    from mjx_vcf import checkpoint
     from mjx_vcf.cli import main
+    from mjx_vcf.host import checkpoint
 
     run_dir = tmp_path / "run"
     _finished_looking_run(run_dir)
@@ -102,7 +102,7 @@ def test_overwrite_replaces_the_old_run_entirely(tmp_path, capsys):
 def test_a_run_the_warm_up_covers_warns_before_training(tmp_path, capsys):
     """The default warm-up (10k steps) outlasts e.g. ``--steps 2000``: such a run used to do zero
     updates and exit 0 in silence. Building the trainer (no compile) now warns on stderr."""
-    from mjx_vcf.train import Trainer
+    from mjx_vcf.host.trainer import Trainer
     from tests.reliability.conftest import rel_config
 
     cases = {  # (total_steps, warmup_steps) -> warned; 2 envs: a round is 100 env steps per seed
@@ -173,8 +173,9 @@ def test_a_kill_while_writing_the_summary_leaves_no_torn_file(finished_run, tmp_
 def test_a_torn_summary_is_not_a_finished_cell(tmp_path):
     """Validated on read: a torn summary.json makes the cell partial (the grid resumes it, which
     rewrites the summary), and the report shows it as such instead of crashing on it."""
-    from mjx_vcf.experiments import cell_results, layout
-    from mjx_vcf.runlog import read_summary
+    from mjx_vcf.experiments.grid import layout
+    from mjx_vcf.experiments.report import cell_results
+    from mjx_vcf.host.runlog import read_summary
     from tests.reliability.conftest import rel_config
 
     run_dir = tmp_path / "cells" / "her" / "FetchReach"

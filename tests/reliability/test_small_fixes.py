@@ -63,7 +63,7 @@ def test_report_refuses_a_missing_reference(tmp_path, capsys) -> None:
 
 
 def test_total_steps_round_up_is_one_line(tmp_path, capsys) -> None:
-    from mjx_vcf.train import Trainer
+    from mjx_vcf.host.trainer import Trainer
 
     Trainer(tiny_config(str(tmp_path / "a"), seeds=(1,), total_steps=250))  # rounds of 100
     err = capsys.readouterr().err.splitlines()
@@ -78,7 +78,7 @@ def test_total_steps_round_up_is_one_line(tmp_path, capsys) -> None:
 def test_mujoco_warnings_go_to_the_run_folder(tmp_path, capsys, monkeypatch) -> None:
     import mujoco
 
-    from mjx_vcf.train import mujoco_warnings_to
+    from mjx_vcf.host.trainer import mujoco_warnings_to
 
     cwd, run_dir = tmp_path / "cwd", tmp_path / "run"
     cwd.mkdir(), run_dir.mkdir()

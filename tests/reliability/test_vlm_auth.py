@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from mjx_vcf.config import TrainConfig
+from mjx_vcf.config.train import TrainConfig
 from mjx_vcf.errors import PREFIX, UserError
 from tests.test_train import tiny_config
 from tests.test_vlm_channel import _as_overrides
@@ -155,7 +155,7 @@ def _vlm_config(run_dir: Path, url: str, total_steps: int = 300) -> TrainConfig:
 
 @pytest.mark.parametrize("server", [(401, 401)], ids=["401"], indirect=True)
 def test_train_refuses_a_rejected_key_before_training(server, key, tmp_path, capsys) -> None:
-    from mjx_vcf.train import Trainer
+    from mjx_vcf.host.trainer import Trainer
 
     run_dir = tmp_path / "run"
     with pytest.raises(UserError, match="refused the credentials"):
@@ -168,7 +168,7 @@ def test_train_refuses_a_rejected_key_before_training(server, key, tmp_path, cap
 def test_failed_calls_are_summarised_loudly(server, key, tmp_path, capsys) -> None:
     """5xx: no fatal error, training completes; one stderr line names the failures by kind, and
     summary.json says the channel got no answer. The key is in no file."""
-    from mjx_vcf.train import Trainer
+    from mjx_vcf.host.trainer import Trainer
 
     run_dir = tmp_path / "run"
     summary = Trainer(_vlm_config(run_dir, server.url, total_steps=1400)).run()

@@ -16,7 +16,7 @@ import jax
 import numpy as np
 import pytest
 
-from mjx_vcf.config import TrainConfig
+from mjx_vcf.config.train import TrainConfig
 from tests.reliability.conftest import rel_config
 from tests.reliability.fault_server import MODES, counterfactuals_accepted, train_through_faulty_api
 from tests.reliability.harness import rows
@@ -104,7 +104,7 @@ def test_buffer_holds_only_verifier_accepted_counterfactuals(faulty_run):
 def test_bad_priorities_are_replaced_counted_and_training_continues(faulty_run):
     """NaN, inf and negative |TD| at three steps of the same (Semantic PER) run: every bad row is
     counted, the run completed, and the final sum trees are finite, non-negative and consistent."""
-    from mjx_vcf.replay import sum_tree
+    from mjx_vcf.learner.replay import sum_tree
 
     rejected = np.sum([r["td_rejected"] for r in rows(faulty_run["run_dir"], "train")], axis=0)
     np.testing.assert_array_equal(rejected, [6, 6])  # 3 faults x 2 updates per vector step, per seed

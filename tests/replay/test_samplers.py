@@ -18,9 +18,9 @@ import scipy.stats
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mjx_vcf.replay import buffer, per, sampling, sum_tree
-from mjx_vcf.replay.buffer import EpisodeBatch
-from mjx_vcf.replay.sampler_config import SamplerConfig, sampler_for_method
+from mjx_vcf.config.sampler import SamplerConfig, sampler_for_method
+from mjx_vcf.learner.replay import buffer, per, sampling, sum_tree
+from mjx_vcf.learner.replay.buffer import EpisodeBatch
 from tests.strategies import float32_choices
 
 SETTINGS = settings(

@@ -13,8 +13,8 @@ import scipy.stats
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mjx_vcf.replay import sum_tree
-from mjx_vcf.replay.sum_tree import MIN, SUM
+from mjx_vcf.learner.replay import sum_tree
+from mjx_vcf.learner.replay.sum_tree import MIN, SUM
 from tests.strategies import float32_choices
 
 SETTINGS = settings(

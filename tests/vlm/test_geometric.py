@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_vcf.geometric import geometric_actions, geometric_goal, geometric_localise
+from mjx_vcf.channels.geometric import geometric_actions, geometric_goal, geometric_localise
 from mjx_vcf.vlm.core.types import EpisodeRecord
 from mjx_vcf.vlm.providers.local import GeometricProvider
 

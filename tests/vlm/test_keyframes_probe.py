@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from mjx_vcf.experiments.vlm_probe import collect_failed_episodes, run_probe
+from mjx_vcf.experiments.probe.vlm_probe import collect_failed_episodes, run_probe
 from mjx_vcf.vlm.core.keyframes import (
     TARGET_RGBA,
     KeyframeConfig,
@@ -133,7 +133,7 @@ def test_probe_anthropic_with_judge(push_records, tmp_path, api_key: str) -> Non
 
 
 def test_probe_cli(tmp_path, capsys) -> None:
-    from mjx_vcf.experiments.vlm_probe import main
+    from mjx_vcf.experiments.probe.vlm_probe import main
 
     assert (
         main(

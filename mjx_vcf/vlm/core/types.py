@@ -2,7 +2,7 @@
 
 Everything here is plain numpy / Python, never a traced JAX value: the VLM layer runs on host worker
 threads next to the jitted training program, and these objects cross the thread boundary. The JAX
-twins of the geometric rules live in :mod:`mjx_vcf.geometric`.
+twins of the geometric rules live in :mod:`mjx_vcf.channels.geometric`.
 """
 
 from __future__ import annotations

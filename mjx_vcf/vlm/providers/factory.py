@@ -13,6 +13,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+from mjx_vcf.config.vlm import PROVIDERS
 from mjx_vcf.vlm.core.metrics import VLMMetrics
 from mjx_vcf.vlm.core.query import Backend
 from mjx_vcf.vlm.providers.anthropic_backend import DEFAULT_MODEL, AnthropicBackend, AnthropicConfig
@@ -21,7 +22,6 @@ from mjx_vcf.vlm.providers.openai_backend import OpenAICompatBackend, OpenAIComp
 from mjx_vcf.vlm.providers.pricing import CostGuard
 from mjx_vcf.vlm.providers.provider import Provider, QueryConfig, VLMProvider
 from mjx_vcf.vlm.providers.store import CachedBackend, CassetteBackend
-from mjx_vcf.vlm.settings import PROVIDERS
 
 
 def make_backend(

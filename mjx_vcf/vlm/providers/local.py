@@ -1,6 +1,6 @@
 """Rule-based and privileged stand-ins behind the same provider interface.
 
-* :class:`GeometricProvider` ("geometric"): the hand-designed rules of :mod:`mjx_vcf.geometric`
+* :class:`GeometricProvider` ("geometric"): the hand-designed rules of :mod:`mjx_vcf.channels.geometric`
   run on the host CPU (the paper's geometric counterfactual baseline, and the heuristic localiser
   of the keyframe-agreement metric).
 * :class:`OracleProvider` ("oracle"): forks the env at the failure step and runs the scripted
@@ -20,7 +20,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from mjx_vcf.geometric import (
+from mjx_vcf.channels.geometric import (
     DEFAULT_CONFIG,
     GeometricConfig,
     geometric_actions,

@@ -1,0 +1,248 @@
+"""Orbax checkpoints of the whole training state (learners, replay buffers, RNG, counters).
+
+Writes are synchronous (the next training chunk donates the arrays being saved). A checkpoint is
+*complete* once orbax has renamed its temporary directory into place (``commit_success.txt``)
+and ``meta.json`` (counters, config and a CRC-32 of every array) has been renamed in beside it;
+both renames are atomic, so a kill at any moment leaves either a complete checkpoint or one that
+:func:`restore_latest` recognises as incomplete. Older checkpoints are deleted only after a newer
+one is complete, so a kill during a save costs at most one checkpoint interval, whatever
+``keep``. :func:`restore_latest` walks back from the newest step and skips, saying why, any
+directory that is partial, unreadable or whose arrays no longer match their checksums (bit rot
+that orbax itself would restore silently); orbax's leftover temporary directories are reported
+and removed. A step saved again (the run resumed from an earlier checkpoint) replaces whatever an
+interrupted save left there.
+
+Test-only kill points (``MJX_VCF_FAULT=kill_ckpt_{write,commit,meta}@ROUND``) live in
+:mod:`mjx_vcf.program.faults`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import json
+import logging
+import os
+import shutil
+import sys
+import zlib
+from collections.abc import Iterator
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from mjx_vcf.program import faults
+
+CHECKPOINT_DIR = "checkpoints"
+
+
+class NoCheckpointError(RuntimeError):
+    """The run directory holds no readable checkpoint."""
+
+
+def _manager(run_dir: str) -> ocp.CheckpointManager:
+    # Retention is ours (_prune, after meta.json is written), not orbax's: orbax would delete the
+    # previous checkpoint before this one is complete by our definition.
+    return ocp.CheckpointManager(
+        os.path.abspath(os.path.join(run_dir, CHECKPOINT_DIR)),
+        options=ocp.CheckpointManagerOptions(
+            max_to_keep=None, enable_async_checkpointing=False, create=True, cleanup_tmp_directories=True
+        ),
+    )
+
+
+def _say(message: str) -> None:
+    print(f"[checkpoint] {message}", file=sys.stderr, flush=True)
+
+
+_skipped: dict[str, str] = {}
+"""Checkpoint path -> why :func:`restore_latest` skipped it, so that :func:`save`, replacing it
+later in the same process, says what it found there."""
+
+
+_ORPHANED = ("Future exception was never retrieved", "Task exception was never retrieved")
+
+
+class _DropOrphanedReads(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith(_ORPHANED)
+
+
+_quiet_installed = False
+
+
+@contextlib.contextmanager
+def _quiet_failed_reads() -> Iterator[None]:
+    """Drop the echoes of a failed orbax read, which otherwise bury the one ``skipping step`` line.
+
+    When a restore fails, the other pending reads of that restore fail too, after orbax closed
+    their asyncio loop: tensorstore's callbacks report ``RuntimeError('Event loop is closed')``
+    through ``sys.unraisablehook``, and asyncio logs each orphaned future as "Future exception was
+    never retrieved" when it is collected (hundreds of tracebacks for a trainer state). Only those
+    two are dropped. They are installed before a restore's first read (the siblings of a failing
+    read echo while it is still failing) and stay for the rest of the process: tensorstore's
+    callbacks can still fire on its own threads after the restore returned (about one run in four
+    leaked such lines when the filters came on at the first failure and went off at the end)."""
+    global _quiet_installed
+    if not _quiet_installed:
+        previous = sys.unraisablehook
+
+        def hook(u: Any) -> None:
+            if not (isinstance(u.exc_value, RuntimeError) and str(u.exc_value) == "Event loop is closed"):
+                previous(u)
+
+        sys.unraisablehook = hook
+        logging.getLogger("asyncio").addFilter(_DropOrphanedReads())
+        _quiet_installed = True
+    try:
+        yield
+    finally:
+        gc.collect()  # the orphaned futures log when collected: most of them here
+
+
+def fingerprint(tree: Any) -> dict[str, str] | None:
+    """``{tree path: "dtype shape crc32"}`` of every leaf; None when some array is not fully
+    addressable from this process (multi-host), where a host-side checksum cannot be taken."""
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    if any(isinstance(x, jax.Array) and not x.is_fully_addressable for _, x in leaves):
+        return None
+    out = {}
+    for path, x in leaves:
+        a = np.asarray(jax.device_get(x))
+        crc = zlib.crc32(np.ascontiguousarray(a).reshape(-1).view(np.uint8))
+        out[jax.tree_util.keystr(path)] = f"{a.dtype.str} {a.shape} {crc:08x}"
+    return out
+
+
+def save(run_dir: str, step: int, tree: Any, meta: dict[str, Any], keep: int = 2) -> str:
+    """Save ``tree`` as checkpoint ``step`` with JSON metadata beside it; returns its path."""
+    root = os.path.abspath(os.path.join(run_dir, CHECKPOINT_DIR))
+    path = os.path.join(root, str(step))
+    if os.path.exists(path) and jax.process_index() == 0:
+        # Only a step after the one resumed from is ever saved: one restore_latest skipped (say
+        # why), or one newer than the round a pack resumed from, or what an interrupted save left.
+        found = _skipped.pop(path, None)
+        if found is None:
+            found = (
+                "a complete checkpoint newer than the step resumed from"
+                if is_complete(path)
+                else "incomplete, left by an interrupted save"
+            )
+        _say(f"replacing step {step}, which held: {found}")
+        shutil.rmtree(path)
+    mngr = _manager(run_dir)
+    faults.checkpoint_phase("write", step, root)
+    mngr.save(step, args=ocp.args.StandardSave(tree), force=True)
+    mngr.wait_until_finished()
+    mngr.close()
+    faults.checkpoint_phase("commit", step, root)
+    meta = {**meta, "checksums": fingerprint(tree)}
+    with open(os.path.join(path, "meta.json.tmp"), "w") as f:
+        json.dump(meta, f)
+        f.flush()
+        os.fsync(f.fileno())
+    faults.checkpoint_phase("meta", step, root)
+    os.replace(os.path.join(path, "meta.json.tmp"), os.path.join(path, "meta.json"))
+    if jax.process_index() == 0:
+        _prune(run_dir, keep)
+    return path
+
+
+def _prune(run_dir: str, keep: int) -> None:
+    """Delete complete checkpoints beyond the newest ``keep`` and incomplete ones older than the
+    newest complete one (leftovers of interrupted saves)."""
+    all_steps = steps(run_dir)
+    complete = [s for s in all_steps if is_complete(_path(run_dir, s))]
+    if not complete:
+        return
+    kept = set(complete[-keep:])
+    for s in all_steps:
+        if s not in kept and s < complete[-1]:
+            shutil.rmtree(_path(run_dir, s), ignore_errors=True)
+
+
+def _path(run_dir: str, step: int) -> str:
+    return os.path.join(run_dir, CHECKPOINT_DIR, str(step))
+
+
+def is_complete(path: str) -> bool:
+    return os.path.exists(os.path.join(path, "commit_success.txt")) and os.path.exists(
+        os.path.join(path, "meta.json")
+    )
+
+
+def steps(run_dir: str) -> list[int]:
+    root = os.path.join(run_dir, CHECKPOINT_DIR)
+    if not os.path.isdir(root):
+        return []
+    return sorted(int(n) for n in os.listdir(root) if n.isdigit())
+
+
+def _mismatches(tree: Any, checksums: dict[str, str] | None) -> list[str]:
+    """Tree paths whose restored bytes differ from the checksums saved with them."""
+    if checksums is None:  # saved without checksums (multi-host, or an older checkpoint)
+        return []
+    now = fingerprint(tree) or {}
+    return [k for k in sorted(set(now) | set(checksums)) if now.get(k) != checksums.get(k)]
+
+
+def restore_latest(
+    run_dir: str, abstract_tree: Any, max_step: int | None = None
+) -> tuple[int, Any, dict[str, Any]]:
+    """(step, tree, meta) of the newest complete, readable checkpoint whose arrays match their
+    checksums (and whose step is <= ``max_step``, if given); every directory skipped on the way is
+    reported on stderr with the reason."""
+    root = os.path.join(run_dir, CHECKPOINT_DIR)
+    for name in sorted(os.listdir(root)) if os.path.isdir(root) else []:
+        if faults.ORBAX_TMP_MARKER in name:
+            _say(f"ignoring {os.path.join(root, name)}: partial write of an interrupted save (removed)")
+    candidates = [s for s in steps(run_dir) if max_step is None or s <= max_step]
+    if not candidates:
+        raise NoCheckpointError(
+            f"no checkpoint in {root}" + (f" at step <= {max_step}" if max_step is not None else "")
+        )
+
+    def skip(step: int, path: str, why: str) -> None:
+        _skipped[os.path.abspath(path)] = why
+        _say(f"skipping step {step} ({path}): {why}")
+
+    mngr = _manager(run_dir)
+    quiet = contextlib.ExitStack()
+    # On before the first read: a failed read's sibling reads echo while it is still failing.
+    quiet.enter_context(_quiet_failed_reads())
+    try:
+        for step in reversed(candidates):
+            path = _path(run_dir, step)
+            if not is_complete(path):
+                missing = [
+                    n
+                    for n in ("commit_success.txt", "meta.json")
+                    if not os.path.exists(os.path.join(path, n))
+                ]
+                skip(step, path, f"incomplete, interrupted save (no {' or '.join(missing)})")
+                continue
+            try:
+                with open(os.path.join(path, "meta.json")) as f:
+                    meta = json.load(f)
+                tree = mngr.restore(step, args=ocp.args.StandardRestore(abstract_tree))
+            except Exception as e:  # corrupt files: fall back to the previous checkpoint
+                skip(step, path, f"unreadable ({type(e).__name__}: {str(e)[:300]})")
+                continue
+            bad = _mismatches(tree, meta.get("checksums"))
+            if bad:
+                skip(step, path, f"corrupt, checksum mismatch in {', '.join(bad[:3])}")
+                continue
+            if step != candidates[-1]:
+                _say(f"restored step {step}, the newest usable checkpoint")
+            return step, tree, meta
+    finally:
+        mngr.close()
+        quiet.close()
+    raise NoCheckpointError(f"no readable checkpoint among steps {candidates} in {root}")
+
+
+def abstract(tree: Any) -> Any:
+    """Shape/dtype skeleton of a pytree, for restoring into."""
+    return jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)

@@ -1,0 +1,436 @@
+"""The host-side VLM channel: failed episodes out of the jitted training program, VLM answers back
+in, without training ever waiting for a VLM.
+
+Per chunk of rounds the training program emits a few failed episodes per seed (observations,
+actions and a physics snapshot at every step). :class:`HostVLMChannel` turns the ones the call
+gate admits into :class:`~mjx_vcf.vlm.core.types.EpisodeRecord` s (keyframes are rendered from lazily
+forked States) and submits them to a :class:`~mjx_vcf.vlm.runtime.worker.VLMWorkerPool`. Finished jobs are
+polled between chunks and applied on device by one jitted function (the device-side queue):
+
+* the localised failure step becomes the episode's Semantic-PER window (dropped, and counted, if
+  the slot has been overwritten meanwhile);
+* ACTION proposals are padded, perturbed into best-of-P candidates and verified from the fork at
+  the proposal's start step, which the host kept; only accepted rollouts are written
+  ('verified'), or every rollout ('action-unverified');
+* corrective positions (VLM-CF, 'goal') pass the teleport gate, then relabel a copy of the failed
+  episode.
+
+Nothing the verifier did not accept reaches the buffer on the verified channel, whatever the
+provider answered; unusable answers fall back to plain HER and are counted.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections import OrderedDict
+from collections.abc import Iterator, Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from mjx_vcf.channels import verifier
+from mjx_vcf.learner.replay import buffer, sampling
+from mjx_vcf.vlm.core.metrics import VLMMetrics
+from mjx_vcf.vlm.core.types import EpisodeRecord, raise_if_fatal
+from mjx_vcf.vlm.providers.anthropic_backend import AnthropicConfig
+from mjx_vcf.vlm.providers.factory import make_provider, preflight
+from mjx_vcf.vlm.providers.pricing import CostGuard
+from mjx_vcf.vlm.runtime.gate import CallGate, GateConfig
+from mjx_vcf.vlm.runtime.worker import PipelineConfig, VLMWorkerPool
+
+
+@struct.dataclass
+class VLMOut:
+    """What one round hands the host, per seed (leading axis K failed-episode candidates)."""
+
+    obs: jax.Array  # [K, T+1, obs]
+    achieved_goal: jax.Array  # [K, T+1, 3]
+    desired_goal: jax.Array  # [K, 3]
+    action: jax.Array  # [K, T, 4]
+    snapshots: Any  # [K, T+1, ...]
+    slots: jax.Array  # [K]
+    episode_ids: jax.Array  # [K]
+    valid: jax.Array  # [K] failed episodes (others are padding)
+    index: jax.Array  # [K] each candidate's env index in the round
+    success: jax.Array  # [N] every episode's final success (for the call gate's rolling rate)
+
+
+def select_for_host(
+    rng: jax.Array,
+    episodes: buffer.EpisodeBatch,
+    snapshots: Any,
+    success: jax.Array,
+    slots: jax.Array,
+    ids: jax.Array,
+    k: int,
+) -> VLMOut:
+    """Up to ``k`` failed episodes of a round, in random order (device side)."""
+    n = success.shape[0]
+    k = min(k, n)
+    failed = success < 0.5
+    idx = jnp.argsort(jnp.where(failed, jax.random.uniform(rng, (n,)), 2.0))[:k]
+    return VLMOut(
+        obs=episodes.obs[idx],
+        achieved_goal=episodes.achieved_goal[idx],
+        desired_goal=episodes.desired_goal[idx],
+        action=episodes.action[idx],
+        snapshots=jax.tree.map(lambda x: x[idx], snapshots),
+        slots=slots[idx],
+        episode_ids=ids[idx],
+        valid=failed[idx],
+        index=idx.astype(jnp.int32),
+        success=success,
+    )
+
+
+@struct.dataclass
+class VLMInputs:
+    """One seed's batch of finished answers (leading axis Q, padded; ``*_valid`` mark real rows)."""
+
+    loc_slots: jax.Array  # [Q]
+    loc_ids: jax.Array  # [Q]
+    loc_t_fail: jax.Array  # [Q]
+    loc_score: jax.Array  # [Q]
+    loc_valid: jax.Array  # [Q]
+    forks: verifier.Forks  # [Q]
+    proposals: jax.Array  # [Q, H, 4] padded action proposals
+    goal_episodes: buffer.EpisodeBatch  # [Q] failed episodes to relabel (goal channel)
+    corrective_goal: jax.Array  # [Q, 3]
+    goal_valid: jax.Array  # [Q]
+
+
+def apply_inputs(program: Any, s: Any, inputs: VLMInputs, key: jax.Array) -> tuple[Any, dict]:
+    """Device side: write one seed's answers into its replay state."""
+    c = program.config
+    replay = s.replay
+    replay, applied, stale = buffer.set_localisation(
+        replay, inputs.loc_slots, inputs.loc_ids, inputs.loc_t_fail, inputs.loc_score, inputs.loc_valid
+    )
+    replay = sampling.on_localisation(replay, inputs.loc_slots, applied, c.sampler)
+    metrics = {"vlm_localised": jnp.sum(applied), "vlm_stale": jnp.sum(stale)}
+    channel = c.cf.channel
+    if c.cf.proposer == "vlm" and channel in ("verified", "action-unverified"):
+        candidates = verifier.perturb(inputs.proposals, c.cf.candidates, key, c.cf.perturbation)
+        result = verifier.verify(program.env, inputs.forks, candidates, c.cf.verifier)
+        mask = result.any_accepted if channel == "verified" else inputs.forks.valid
+        replay, cf_slots, _ = buffer.add(replay, result.episodes, mask, buffer.SOURCE_COUNTERFACTUAL)
+        replay = sampling.on_insert(replay, cf_slots, c.sampler)
+        metrics.update(
+            vlm_verified=jnp.sum(inputs.forks.valid),
+            vlm_accepted=jnp.sum(result.any_accepted),
+            vlm_written=jnp.sum(mask),
+        )
+    elif c.cf.proposer == "vlm" and channel == "goal":
+        passes = verifier.teleport_gate(
+            inputs.corrective_goal, inputs.goal_episodes.desired_goal, c.cf.verifier.teleport_rho
+        )
+        passes = passes & inputs.goal_valid
+        relabelled = inputs.goal_episodes.replace(desired_goal=inputs.corrective_goal)
+        replay, cf_slots, _ = buffer.add(replay, relabelled, passes, buffer.SOURCE_COUNTERFACTUAL)
+        replay = sampling.on_insert(replay, cf_slots, c.sampler)
+        metrics.update(
+            vlm_goal_proposals=jnp.sum(inputs.goal_valid),
+            vlm_teleport_rejected=jnp.sum(inputs.goal_valid & ~passes),
+            vlm_written=jnp.sum(passes),
+        )
+    return s.replace(replay=replay), {k: v.astype(jnp.float32) for k, v in metrics.items()}
+
+
+class _LazyStates(Mapping):
+    """Env States of one stored episode, forked from its snapshots only when a renderer asks."""
+
+    def __init__(self, fork: Any, snapshots: Any, goal: np.ndarray, obs: np.ndarray):
+        self._fork, self._snapshots, self._goal, self._obs = fork, snapshots, goal, obs
+        self._n = obs.shape[0]
+        self._cache: dict[int, Any] = {}
+
+    def __getitem__(self, t: int) -> Any:
+        if not 0 <= t < self._n:
+            raise KeyError(t)
+        if t not in self._cache:
+            snap = jax.tree.map(lambda x: x[t], self._snapshots)
+            self._cache[t] = self._fork(snap, self._goal, t, self._obs[t])
+        return self._cache[t]
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(range(self._n))
+
+    def __len__(self) -> int:
+        return self._n
+
+
+CASSETTE_FILE = "cassette.jsonl"
+
+
+def _cassette_path(path: str | None) -> str | None:
+    """``vlm.cassette_dir`` / ``vlm.record_dir`` name a folder; the cassette is one file in it
+    (a path ending in .jsonl is taken as the file itself)."""
+    if path is None or path.endswith(".jsonl"):
+        return path
+    os.makedirs(path, exist_ok=True)
+    return os.path.join(path, CASSETTE_FILE)
+
+
+class HostVLMChannel:
+    """Gate -> worker pool -> device queue, between training chunks."""
+
+    def __init__(self, program: Any, metrics_sink: Any = None):
+        c = program.config
+        v = c.vlm
+        self.program = program
+        self.env = program.env
+        self.metrics = VLMMetrics()
+        self.guard = CostGuard(per_call_cap_usd=v.per_call_cap_usd, run_budget_usd=v.budget_usd)
+        self.gate = CallGate(GateConfig(success_threshold=v.min_success), self.guard)
+        provider = make_provider(
+            v.provider,
+            v.model,
+            metrics=self.metrics,
+            cache_dir=v.cache_dir,
+            cassette=_cassette_path(v.cassette_dir or v.record_dir),
+            record=v.record_dir is not None,
+            env_for={self.env.name: self.env},
+            guard=self.guard,
+            base_url=v.base_url,
+            anthropic=AnthropicConfig(timeout_s=v.timeout_s, max_retries=v.max_retries),
+        )
+        preflight(provider)  # a rejected key or unknown model stops here, before the run starts
+        self.provider_name, self.model = provider.name, provider.model
+        variant = None
+        if c.cf.proposer == "vlm":
+            variant = "ACHIEVED_GOAL" if c.cf.channel == "goal" else "ACTION"
+        self.pool = VLMWorkerPool(
+            provider,
+            pipeline=PipelineConfig(localise=c.localizer == "vlm", propose=variant),
+            max_workers=v.concurrency,
+            max_pending=v.max_pending,
+            metrics=self.metrics,
+        )
+        self.queue = max(1, v.max_pending)
+        self.horizon = c.cf.verifier.horizon
+        self._episodes: OrderedDict[int, tuple[int, dict[str, np.ndarray]]] = OrderedDict()
+        self._fork = jax.jit(self.env.fork)
+        self._apply = jax.jit(jax.vmap(functools.partial(apply_inputs, program)))
+        self.counts = {
+            "submitted": 0,
+            "pool_full": 0,
+            "gated_out": 0,
+            "answers": 0,
+            "unusable": 0,
+            "forgotten": 0,
+        }
+
+    # -- out of the training program ------------------------------------------------------------
+    def collect(self, out: VLMOut) -> None:
+        """Submit the gate-admitted failed episodes of a chunk's rounds ([R, S, K] arrays)."""
+        out = jax.device_get(out)
+        rounds, seeds = out.valid.shape[:2]
+        for r in range(rounds):
+            for s in range(seeds):
+                # The gate sees every finished episode (its rolling success rate) and names the
+                # failed ones it admits; only the round's device-selected candidates can be sent.
+                admitted = {int(i) for i in self.gate.select(np.asarray(out.success[r, s]) > 0.5)}
+                for i in np.nonzero(out.valid[r, s])[0]:
+                    if int(out.index[r, s, i]) in admitted:
+                        self._submit(out, r, s, int(i))
+                    else:
+                        self.counts["gated_out"] += 1
+
+    def _submit(self, out: VLMOut, r: int, s: int, i: int) -> None:
+        ep = {
+            "obs": np.asarray(out.obs[r, s, i]),
+            "achieved_goal": np.asarray(out.achieved_goal[r, s, i]),
+            "desired_goal": np.asarray(out.desired_goal[r, s, i]),
+            "action": np.asarray(out.action[r, s, i]),
+            "snapshots": jax.tree.map(lambda x: np.asarray(x[r, s, i]), out.snapshots),
+            "slot": int(out.slots[r, s, i]),
+        }
+        episode_id = int(out.episode_ids[r, s, i])
+        if not hasattr(self, "_template"):
+            self._template = {k: jax.tree.map(np.zeros_like, v) for k, v in ep.items() if k != "slot"}
+        record = EpisodeRecord.from_rollout(
+            self.env.name,
+            ep["obs"],
+            ep["achieved_goal"],
+            ep["desired_goal"],
+            ep["action"],
+            episode_id=episode_id,
+            slot=ep["slot"],
+            success=False,
+            states=_LazyStates(self._fork, ep["snapshots"], ep["desired_goal"], ep["obs"]),
+        )
+        if not self.pool.submit(record):
+            self.counts["pool_full"] += 1
+            return
+        self.counts["submitted"] += 1
+        # Episode ids are unique per seed only: key by (seed, id).
+        self._episodes[(s, episode_id)] = (s, ep)
+        while len(self._episodes) > 4 * self.queue:
+            self._episodes.popitem(last=False)
+            self.counts["forgotten"] += 1
+
+    # -- back into the replay buffers -------------------------------------------------------------
+    def apply(self, states: Any, key: jax.Array) -> tuple[Any, dict[str, float]]:
+        """Poll finished jobs and write them on device; never blocks on a VLM. Raises
+        :class:`~mjx_vcf.vlm.core.types.VLMSetupError` on a rejected key or unknown model."""
+        results = self.pool.poll()
+        if not results:
+            return states, {}
+        n_seeds = len(self.program.config.seeds)
+        per_seed: list[list[tuple[Any, dict]]] = [[] for _ in range(n_seeds)]
+        for res in results:
+            raise_if_fatal(res.localisation, res.proposal, res.judgement)
+            self.counts["answers"] += 1
+            match = next(
+                (
+                    (k, v)
+                    for k, v in self._episodes.items()
+                    if k[1] == res.episode_id and v[1]["slot"] == res.slot
+                ),
+                None,
+            )
+            if match is None or res.error:
+                self.counts["unusable"] += 1
+                continue
+            (s, _), (_, ep) = match
+            del self._episodes[match[0]]
+            per_seed[s].append((res, ep))
+        totals: dict[str, float] = {}
+        for start in range(0, max((len(x) for x in per_seed), default=0), self.queue):
+            inputs = self._pack([rows[start : start + self.queue] for rows in per_seed])
+            states, m = self._apply(states, inputs, jax.random.split(key, n_seeds))
+            for k, v in jax.device_get(m).items():
+                totals[k] = totals.get(k, 0.0) + float(np.sum(v))
+        return states, totals
+
+    def summary(self) -> dict[str, Any]:
+        """What the channel got from the VLM over the run, for summary.json: calls, answers that
+        arrived and parsed, failures by kind, and a ``warning`` when any call failed or no call
+        gave a usable answer (None otherwise)."""
+        c = dict(self.metrics.counts)
+        calls, answered, parsed = c.get("calls", 0), c.get("answered", 0), c.get("parsed", 0)
+        failures = {k.split("/", 1)[1]: n for k, n in sorted(c.items()) if k.startswith("failures/")}
+        warning = None
+        who = f"VLM channel ({self.provider_name} {self.model})"
+        if calls == 0:
+            warning = f"{who} made no call: no failed episode reached it; every episode used plain HER"
+        elif parsed == 0 or failures:
+            kinds = ", ".join(f"{k} {n}" for k, n in sorted(failures.items(), key=lambda kv: -kv[1]))
+            warning = (
+                f"{who}: {parsed} of {calls} calls gave a usable answer"
+                + (" (no VLM answer at all)" if parsed == 0 else "")
+                + (f"; failures, which fell back to HER: {kinds}" if kinds else "")
+            )
+        return {
+            "provider": self.provider_name,
+            "model": self.model,
+            "calls": calls,
+            "answered": answered,
+            "parsed": parsed,
+            "failures": failures,
+            "no_answer": parsed == 0,
+            "warning": warning,
+        }
+
+    def _pack(self, rows_per_seed: list[list[tuple[Any, dict]]]) -> VLMInputs:
+        """Pad each seed's answers to the queue size and stack over seeds (host numpy)."""
+        q, h = self.queue, self.horizon
+        packed = [self._pack_seed(rows, q, h) for rows in rows_per_seed]
+        return jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *packed)
+
+    def _pack_seed(self, rows: list[tuple[Any, dict]], q: int, h: int) -> VLMInputs:
+        template = self._template_episode()
+        obs_size = template["obs"].shape[-1]
+        z = {
+            "loc_slots": np.full(q, -1, np.int32),
+            "loc_ids": np.full(q, -1, np.int32),
+            "loc_t_fail": np.zeros(q, np.int32),
+            "loc_score": np.zeros(q, np.float32),
+            "loc_valid": np.zeros(q, bool),
+            "fork_obs": np.zeros((q, obs_size), np.float32),
+            "fork_goal": np.zeros((q, 3), np.float32),
+            "fork_step": np.zeros(q, np.int32),
+            "fork_valid": np.zeros(q, bool),
+            "proposals": np.zeros((q, h, 4), np.float32),
+            "corrective_goal": np.zeros((q, 3), np.float32),
+            "goal_valid": np.zeros(q, bool),
+        }
+        episodes = [template] * q  # padding rows share one zero episode
+        snaps = [jax.tree.map(lambda x: x[0], template["snapshots"])] * q
+        for j, (res, ep) in enumerate(rows):
+            episodes[j] = ep
+            step = int(res.failure_step) if res.failure_step is not None else 0
+            step = int(np.clip(step, 0, h - 1))
+            if res.localisation is not None and res.localisation.ok:
+                z["loc_slots"][j], z["loc_ids"][j] = ep["slot"], res.episode_id
+                z["loc_t_fail"][j], z["loc_score"][j], z["loc_valid"][j] = step, 1.0, True
+            prop = res.proposal.proposal if (res.proposal is not None and res.proposal.ok) else None
+            if prop is None:
+                if res.proposal is not None:
+                    self.counts["unusable"] += 1
+                continue
+            start = int(np.clip(prop.start_step, 0, h - 1))
+            if prop.actions is not None:
+                padded = verifier.pad_proposals(
+                    jnp.asarray(prop.actions, jnp.float32)[None],
+                    None,
+                    h,
+                    self.program.config.cf.verifier.pad_rule,
+                )
+                z["proposals"][j] = np.asarray(padded[0])
+                z["fork_obs"][j], z["fork_goal"][j] = ep["obs"][start], ep["desired_goal"]
+                z["fork_step"][j], z["fork_valid"][j] = start, True
+                snaps[j] = jax.tree.map(lambda x, t=start: x[t], ep["snapshots"])
+            if prop.corrective_position is not None:
+                z["corrective_goal"][j] = np.asarray(prop.corrective_position, np.float32)
+                z["goal_valid"][j] = True
+        stack = lambda key: np.stack([e[key] for e in episodes])  # noqa: E731
+        return VLMInputs(
+            loc_slots=z["loc_slots"],
+            loc_ids=z["loc_ids"],
+            loc_t_fail=z["loc_t_fail"],
+            loc_score=z["loc_score"],
+            loc_valid=z["loc_valid"],
+            forks=verifier.Forks(
+                snapshot=jax.tree.map(lambda *xs: np.stack(xs), *snaps),
+                observation=z["fork_obs"],
+                goal=z["fork_goal"],
+                step=z["fork_step"],
+                valid=z["fork_valid"],
+            ),
+            proposals=z["proposals"],
+            goal_episodes=buffer.EpisodeBatch(
+                obs=stack("obs"),
+                achieved_goal=stack("achieved_goal"),
+                desired_goal=stack("desired_goal"),
+                action=stack("action"),
+            ),
+            corrective_goal=z["corrective_goal"],
+            goal_valid=z["goal_valid"],
+        )
+
+    def _template_episode(self) -> dict[str, Any]:
+        return self._template  # set by the first submission; answers only exist after one
+
+    def as_dict(self) -> dict[str, float]:
+        out = {f"vlm_{k}": float(v) for k, v in self.counts.items()}
+        for name, src in (
+            ("metrics", self.metrics),
+            ("gate", self.gate),
+            ("pool", self.pool),
+            ("cost", self.guard),
+        ):
+            try:
+                for k, v in src.as_dict().items():
+                    if isinstance(v, (int, float, np.floating, np.integer)):
+                        out[f"vlm_{name}_{k}"] = float(v)
+            except AttributeError:
+                continue
+        return out
+
+    def close(self) -> None:
+        self.pool.close(wait=False)
