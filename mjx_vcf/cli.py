@@ -17,50 +17,41 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-from mjx_vcf.config.train import TrainConfig, apply_overrides
+from mjx_vcf.config import flags
+from mjx_vcf.config.fields import field_docs, fields_with_role
+from mjx_vcf.config.overrides import apply_overrides, canonical_path
+from mjx_vcf.config.train import TrainConfig
 from mjx_vcf.errors import PREFIX, ConfigError, OneLineParser, UserError, check_output_dir, parse_set
 from mjx_vcf.host import compile_cache
 from mjx_vcf.host.runlog import clear_logs, write_text_atomic
 
-TRAIN_FLAGS = (
-    ("env", "env"),
-    ("method", "method"),
-    ("steps", "total_steps"),
-    ("seeds", "seeds"),
-    ("out", "out_dir"),
-    ("num_envs", "num_envs"),
-    ("backend", "backend"),
-    ("utd", "utd"),
-    ("warmup", "warmup_steps"),
-    ("eval_every", "eval_every"),
-    ("checkpoint_every", "checkpoint_every"),
-    ("replay_capacity", "replay_capacity"),
-    ("collision", "collision"),
-)
-"""``train``'s flags (argparse dest) and the config fields they set."""
-
-RESUME_MAY_CHANGE = ("total_steps", "progress", "tensorboard", "keep_checkpoints", "threads", "devices")
+RESUME_MAY_CHANGE = fields_with_role(TrainConfig, "resume_may_change")
 """Fields a ``--resume`` may change: the horizon (extended only) and fields that change how a run
 is logged, kept or placed, never what it computes (the grid's unhashed fields, plus the horizon)."""
 
+TRAIN_FLAG_NOTES = {
+    "method": "Flags and --set apply on top of the preset.",
+    "seeds": "Comma-separated, e.g. 42,123,999.",
+}
+"""Help text the train flags add to their field's docstring (the method list joins at build time)."""
+
 
 def _flag_overrides(args: argparse.Namespace) -> dict[str, tuple[str, Any]]:
-    """``{config field: (the flag as typed, value)}`` of every train flag given."""
-    out: dict[str, tuple[str, Any]] = {}
-    for dest, field in TRAIN_FLAGS:
-        value = getattr(args, dest, None)
-        if value is not None:
-            out[field] = (f"--{dest.replace('_', '-')}", value)
-    if getattr(args, "no_progress", False):
-        out["progress"] = ("--no-progress", False)
+    """``{config field: (the flag as typed, value)}`` of every train flag and ``--set`` given
+    (aliases such as ``her.n_sampled_goal`` under their field's name)."""
+    out = flags.given(args)
     for key, value in parse_set(args.set or []).items():
-        out[key] = (f"--set {key}={value}", value)
+        field = canonical_path(TrainConfig, key)
+        out.pop(field, None)
+        out[field] = (f"--set {key}={value}", value)
     return out
 
 
 def _train_config(args: argparse.Namespace) -> TrainConfig:
-    overrides = {k: v for k, (_, v) in _flag_overrides(args).items() if k != "method"}
-    return TrainConfig.for_method(args.method or "her", **overrides).validate()
+    """The run's config: its method's preset (``--method``, default her), then every other flag."""
+    overrides = {k: v for k, (_, v) in _flag_overrides(args).items()}
+    method = overrides.pop("method", "her")
+    return TrainConfig.for_method(method, **overrides).validate()
 
 
 def _field(config: Any, dotted: str) -> Any:
@@ -339,32 +330,29 @@ def build_parser() -> argparse.ArgumentParser:
     v.set_defaults(func=cmd_vlm)
 
     d = sub.add_parser("demo", help="the embedded default job: SAC+HER on FetchReach, 3 seeds, 20k steps")
-    d.add_argument("--out", help="run directory (default runs/demo)")
-    d.add_argument("--backend", help="auto | mjx | warp | mujoco")
+    d.add_argument("--out", help=f"{field_docs(TrainConfig)['out_dir']} (default {DEMO['out_dir']})")
+    d.add_argument("--backend", help=field_docs(TrainConfig)["backend"])
     d.add_argument("--overwrite", action="store_true", help="replace a run already in the directory")
     _add_compile_cache(d)
     d.set_defaults(func=cmd_demo)
 
-    t = sub.add_parser("train", help="train one (env, method) on all its seeds in one program")
-    t.add_argument("--env", help="FetchReach | FetchPush | FetchPickAndPlace | FetchSlide")
-    t.add_argument("--method", help=f"one of: {', '.join(METHODS)} (default her)")
-    t.add_argument("--steps", type=int, help="env steps per seed")
-    t.add_argument("--seeds", help="comma-separated, e.g. 42,123,999")
-    t.add_argument("--num-envs", type=int, dest="num_envs", help="parallel envs per seed")
-    t.add_argument("--utd", type=float, help="updates per env step")
-    t.add_argument("--warmup", type=int, help="uniform-random warm-up env steps")
-    t.add_argument("--eval-every", type=int, dest="eval_every")
-    t.add_argument("--checkpoint-every", type=int, dest="checkpoint_every")
-    t.add_argument("--replay-capacity", type=int, dest="replay_capacity")
-    t.add_argument("--backend", help="auto | mjx | warp | mujoco")
-    t.add_argument("--collision", help="trimmed | original")
-    t.add_argument("--out", help="run directory")
+    t = sub.add_parser(
+        "train",
+        help="train one (env, method) on all its seeds in one program",
+        usage="mjx-vcf train [--env ENV] [--method METHOD] [--FIELD VALUE ...] [--set KEY=VALUE ...] "
+        "[--out RUN_DIR] [--resume RUN_DIR] [--overwrite]",
+        description="Train one (env, method) on all its seeds in one program. Every config field is a "
+        "flag (below, defaults of --method her) and a --set KEY=VALUE; --method presets the her, "
+        "sampler, localizer and cf fields, and the flags apply on top.",
+    )
+    notes = {**TRAIN_FLAG_NOTES, "method": f"One of: {', '.join(METHODS)}. {TRAIN_FLAG_NOTES['method']}"}
+    flags.add_config_flags(t, TrainConfig.for_method("her"), notes)
     t.add_argument(
         "--resume",
         metavar="RUN_DIR",
         help="continue a run from its newest checkpoint, with its saved config (--steps may extend it; "
-        "--no-progress and --set progress/tensorboard/keep_checkpoints/threads/devices apply; other "
-        "flags that change the config are refused)",
+        f"the flags of {', '.join(RESUME_MAY_CHANGE)} apply; other flags that change the config are "
+        "refused)",
     )
     t.add_argument(
         "--overwrite",
@@ -372,9 +360,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="replace the run already in --out (its config, logs and checkpoints are deleted)",
     )
     t.add_argument(
-        "--set", action="append", metavar="KEY=VALUE", help="override any config field, e.g. sac.gamma=0.95"
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override any config field by its dotted name, e.g. sac.gamma=0.95 or her.n_sampled_goal=4 "
+        "(Stable-Baselines3's HER spellings n_sampled_goal and goal_selection_strategy are aliases of "
+        "her.k and her.strategy)",
     )
-    t.add_argument("--no-progress", action="store_true", dest="no_progress")
     _add_compile_cache(t)
     t.set_defaults(func=cmd_train)
 

@@ -17,14 +17,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import types
-import typing
 from collections.abc import Callable
 from typing import Any
 
 from envs.tasks import TASKS
 from mjx_vcf.config.counterfactual import LOCALIZERS, CFConfig
+from mjx_vcf.config.fields import field
 from mjx_vcf.config.her import HERConfig
+from mjx_vcf.config.overrides import apply_overrides, from_dict
 from mjx_vcf.config.sampler import SamplerConfig, sampler_for_method
 from mjx_vcf.config.vlm import VLMSettings
 from mjx_vcf.errors import ConfigError, raise_problems
@@ -118,8 +118,8 @@ class SACConfig:
 class TrainConfig:
     env: str = "FetchPush"
     """Fetch task: FetchReach, FetchPush, FetchPickAndPlace or FetchSlide."""
-    method: str = "her"
-    """Named method preset (see METHODS); sets HER/sampler/channel fields."""
+    method: str = field("her", per_group=True)
+    """Named method preset (:data:`METHODS`): sets the her, sampler, localizer and cf fields."""
     backend: str = "auto"
     """Physics: 'mjx' (MJX-JAX, device), 'warp' (MJX's MuJoCo Warp, device; needs warp-lang),
     'mujoco' (C MuJoCo callback) or 'auto' (mjx on GPU, else mujoco)."""
@@ -129,11 +129,11 @@ class TrainConfig:
     """Override of the Fetch XML's Newton iterations (100); see BENCHMARKS.md for the cost in parity."""
     ls_iterations: int | None = None
     """Override of the Fetch XML's line-search iterations (50)."""
-    threads: int | None = None
+    threads: int | None = field(None, resume_may_change=True, unhashed=True)
     """mujoco backend only: CPU threads the env batch is stepped on (None: every core this process
     may use; 1: one). Changes speed, never a number, so it is not part of a run's identity
     (grid config hash) and a run may resume with another value."""
-    total_steps: int = 500_000
+    total_steps: int = field(500_000, flag="--steps", host_only=True, resume_may_change=True)
     """Env steps per seed. Training runs in whole rounds of ``num_envs`` x the episode horizon env
     steps per seed (800 for 16 envs x 50), so a value that is not a multiple is rounded up to the
     next round boundary; the trainer says so in one stderr line (the run's logs, checkpoints and
@@ -142,48 +142,48 @@ class TrainConfig:
     """Parallel envs per seed (the paper's protocol is 1)."""
     utd: float = 1.0
     """Gradient updates per env step; num_envs * utd updates per vector step (must be a whole number)."""
-    warmup_steps: int = 10_000
+    warmup_steps: int = field(10_000, flag="--warmup")
     """Env steps (per seed) of uniform-random actions before learning; rounded up to whole episode rounds."""
-    replay_capacity: int = 1_000_000
+    replay_capacity: int = field(1_000_000, per_group=True)
     """Replay capacity in transitions (per seed)."""
-    seeds: tuple[int, ...] = (42, 123, 999)
+    seeds: tuple[int, ...] = field((42, 123, 999), per_group=True)
     """Seeds trained together in one program (vmap)."""
-    devices: int | None = None
+    devices: int | None = field(None, resume_may_change=True, unhashed=True)
     """Split the seed axis over devices (mjx_vcf.program.distributed, docs/distributed.md): None one device
     (default), N the first N of jax.devices(), 0 all of them. Seeds that do not divide the device
     count are padded with dummy seeds that are dropped from every output."""
-    eval_every: int = 10_000
+    eval_every: int = field(10_000, host_only=True)
     """Env steps (per seed) between evaluations; rounded to whole episode rounds."""
-    eval_episodes: int = 20
+    eval_episodes: int = field(20, host_only=True)
     """Fresh episodes per evaluation, deterministic policy."""
-    checkpoint_every: int = 50_000
+    checkpoint_every: int = field(50_000, host_only=True)
     """Env steps (per seed) between checkpoints (rounded to an evaluation boundary)."""
-    keep_checkpoints: int = 2
+    keep_checkpoints: int = field(2, host_only=True, resume_may_change=True, unhashed=True)
     """Checkpoints kept on disk (older ones are deleted after a newer one is complete)."""
-    normalize_obs: bool = True
+    normalize_obs: bool = field(True, per_group=True)
     """Running mean/std normalisation of observations and goals."""
-    norm_clip: float = 5.0
+    norm_clip: float = field(5.0, per_group=True)
     """Clip of normalised inputs."""
-    obs_clip: float = 200.0
+    obs_clip: float = field(200.0, per_group=True)
     """Clip of raw observations before normalisation."""
-    sac: SACConfig = SACConfig()
+    sac: SACConfig = field(SACConfig(), per_group=True)
     """SAC learner hyperparameters."""
-    her: HERConfig = HERConfig()
+    her: HERConfig = field(HERConfig(), per_group=True)
     """Hindsight relabelling."""
-    sampler: SamplerConfig = SamplerConfig()
+    sampler: SamplerConfig = field(SamplerConfig(), per_group=True)
     """Replay sampler (uniform / PER variants)."""
-    localizer: str = "none"
+    localizer: str = field("none", per_group=True)
     """Failure localiser feeding Semantic PER / VLM-RB and the fork step: 'none', 'geometric'
     (on device, every failed episode) or 'vlm' (host threads, needs vlm.provider)."""
-    cf: CFConfig = CFConfig()
+    cf: CFConfig = field(CFConfig(), per_group=True)
     """Counterfactual channel (verified-CF, VLM-CF, oracle-CF, geometric-CF, ablations)."""
-    vlm: VLMSettings = dataclasses.field(default_factory=lambda: VLMSettings())
+    vlm: VLMSettings = field(default_factory=VLMSettings, per_group=True)
     """VLM provider for the 'vlm' localiser/proposer."""
-    out_dir: str = "runs/default"
+    out_dir: str = field("runs/default", flag="--out", host_only=True, per_group=True, unhashed=True)
     """Run directory: config, logs, checkpoints, plots."""
-    tensorboard: bool = True
+    tensorboard: bool = field(True, host_only=True, per_group=True, resume_may_change=True, unhashed=True)
     """Write TensorBoard event files."""
-    progress: bool = True
+    progress: bool = field(True, host_only=True, per_group=True, resume_may_change=True, unhashed=True)
     """Print a live progress line."""
 
     # -- construction ---------------------------------------------------------------------------
@@ -318,7 +318,7 @@ class TrainConfig:
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         if not isinstance(data, dict):  # e.g. a config.json holding a list
             raise ConfigError(f"a run config must be a JSON object of fields, got {type(data).__name__}")
-        return _from_dict(cls, data)
+        return from_dict(cls, data)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -359,138 +359,3 @@ METHODS: dict[str, Callable[[TrainConfig], TrainConfig]] = {
     "vlm-cf": _preset("future", "semantic-per", "vlm", "goal", "vlm"),
     "action-unverified": _preset("future", "semantic-per", "vlm", "action-unverified", "vlm"),
 }
-
-
-def register_method(name: str, preset: Callable[[TrainConfig], TrainConfig]) -> None:
-    """Add a named method preset (used by the PER and counterfactual modules)."""
-    METHODS[name] = preset
-
-
-# ------------------------------------------------------------------------------------------------
-# Overrides ("sac.gamma=0.95") and dict round trips
-# ------------------------------------------------------------------------------------------------
-
-
-def _field_types(cls) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
-
-
-def _coerce(tp: Any, value: Any, name: str) -> Any:
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin in (typing.Union, types.UnionType):
-        is_none = value is None or (isinstance(value, str) and value.lower() in ("none", "null"))
-        if is_none and type(None) in args:
-            return None
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return _coerce(arg, value, name)
-            except (ConfigError, ValueError, TypeError):
-                continue
-        raise ConfigError(f"{name}: cannot read {value!r} as {tp}")
-    if origin is tuple:
-        if isinstance(value, str):
-            value = [v for v in value.replace(" ", "").split(",") if v]
-        elem = args[0] if args else str
-        return tuple(_coerce(elem, v, name) for v in value)
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.lower() in ("1", "true", "yes", "on"):
-            return True
-        if isinstance(value, str) and value.lower() in ("0", "false", "no", "off"):
-            return False
-        raise ConfigError(f"{name}: expected a boolean, got {value!r}")
-    if tp is int:
-        if isinstance(value, bool):
-            raise ConfigError(f"{name}: expected an integer, got {value!r}")
-        if isinstance(value, str):
-            value = value.replace("_", "")
-            try:
-                f = float(value)
-            except ValueError:
-                raise ConfigError(f"{name}: expected an integer, got {value!r}") from None
-            if not math.isfinite(f) or f != int(f):
-                raise ConfigError(f"{name}: expected an integer, got {value!r}")
-            return int(f)
-        if isinstance(value, float) and (not math.isfinite(value) or value != int(value)):
-            raise ConfigError(f"{name}: expected an integer, got {value!r}")
-        try:
-            return int(value)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{name}: expected an integer, got {value!r}") from None
-    if tp is float:
-        try:
-            return float(value)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{name}: expected a number, got {value!r}") from None
-    if tp is str:
-        return str(value)
-    if dataclasses.is_dataclass(tp):
-        if isinstance(value, tp):
-            return value
-        if isinstance(value, dict):
-            return _from_dict(tp, value)
-        raise ConfigError(f"{name}: expected a mapping for {tp.__name__}")
-    return value
-
-
-def _from_dict(cls, data: dict[str, Any]):
-    hints = _field_types(cls)
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - known
-    if unknown:
-        raise ConfigError(
-            f"unknown {cls.__name__} field(s): {', '.join(sorted(unknown))}; valid: {', '.join(sorted(known))}"
-        )
-    kwargs = {k: _coerce(hints[k], v, k) for k, v in data.items()}
-    try:
-        return cls(**kwargs)
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
-
-
-def _override(obj: Any, overrides: dict[str, Any], prefix: str) -> Any:
-    hints = _field_types(type(obj))
-    known = {f.name for f in dataclasses.fields(obj)}
-    nested: dict[str, dict[str, Any]] = {}
-    changes: dict[str, Any] = {}
-    problems: list[str] = []  # every bad override, not just the first: one line names them all
-    for key, value in overrides.items():
-        head, _, rest = key.partition(".")
-        if head not in known:
-            valid = ", ".join(sorted(known))
-            problems.append(
-                f"unknown field {prefix}{key} (valid {prefix.rstrip('.')} fields: {valid})"
-                if prefix
-                else f"unknown config field {key!r} (valid: {valid})"
-            )
-        elif rest:
-            nested.setdefault(head, {})[rest] = value
-        else:
-            try:
-                changes[head] = _coerce(hints[head], value, prefix + head)
-            except ConfigError as e:
-                problems.append(str(e))
-    for head, sub in nested.items():
-        current = changes.get(head, getattr(obj, head))
-        if not dataclasses.is_dataclass(current):
-            problems.append(f"{prefix}{head} has no fields to set")
-            continue
-        try:
-            changes[head] = _override(current, sub, f"{prefix}{head}.")
-        except ConfigError as e:
-            problems.append(str(e))
-    if problems:
-        raise ConfigError("; ".join(problems))
-    try:
-        return dataclasses.replace(obj, **changes)
-    except ValueError as e:
-        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: {e}") from None
-
-
-def apply_overrides(config: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
-    """``config`` with dotted-path overrides applied (``{"sac.gamma": 0.95, "cf.verifier.horizon": 50}``)."""
-    return _override(config, overrides, "")

@@ -18,28 +18,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_vcf.config.fields import fields_with_role
 from mjx_vcf.config.train import ConfigError, TrainConfig
 from mjx_vcf.program import distributed
 
-PER_GROUP_FIELDS = frozenset(
-    {
-        "method",
-        "replay_capacity",
-        "seeds",
-        "normalize_obs",
-        "norm_clip",
-        "obs_clip",
-        "sac",
-        "her",
-        "sampler",
-        "localizer",
-        "cf",
-        "vlm",
-        "out_dir",
-        "tensorboard",
-        "progress",
-    }
-)
+PER_GROUP_FIELDS = frozenset(fields_with_role(TrainConfig, "per_group"))
 """TrainConfig fields in which the runs of one packed Program may differ (each keeps its own
 learners, replay, sampler and channels); every other field -- the env and its physics, the env
 count, UTD and the schedule -- is shared, because the pack steps one env batch in lockstep."""

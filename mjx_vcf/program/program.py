@@ -34,6 +34,7 @@ from flax import struct
 
 import envs
 from mjx_vcf.channels import counterfactual
+from mjx_vcf.config.fields import fields_with_role
 from mjx_vcf.config.train import ConfigError, TrainConfig
 from mjx_vcf.program import distributed, faults
 from mjx_vcf.program.group import Group, SeedState
@@ -61,16 +62,7 @@ def committed(tree: Any) -> Any:
     return jax.tree.map(lambda x: jax.device_put(x, x.sharding), tree)
 
 
-HOST_ONLY_FIELDS = (
-    "out_dir",
-    "total_steps",
-    "eval_every",
-    "eval_episodes",
-    "checkpoint_every",
-    "keep_checkpoints",
-    "progress",
-    "tensorboard",
-)
+HOST_ONLY_FIELDS = fields_with_role(TrainConfig, "host_only")
 """TrainConfig fields that only the host loop reads (its schedule, logs and files), never the
 device program: runs that differ only in these lower to one program (tests/test_train.py checks
 it), so one process may share a Program, and its compiled executables, between them."""

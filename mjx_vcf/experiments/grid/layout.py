@@ -15,6 +15,8 @@ import os
 from collections.abc import Mapping
 from typing import Any
 
+from mjx_vcf.config.fields import fields_with_role
+from mjx_vcf.config.train import TrainConfig
 from mjx_vcf.errors import UserError
 from mjx_vcf.host.runlog import read_summary
 
@@ -31,11 +33,11 @@ NOT_RUN_VLM = "not run: needs a VLM provider"
 STOPPED = "stopped"
 """Outcome prefix of a cell its time limit stopped at a checkpoint (partial, not failed)."""
 
-# Fields that do not change what a cell computes: a finished cell stays finished when they change.
-# `devices` only places the same computation on more GPUs (results agree to float tolerance), so a
-# cell may resume on a machine with another GPU count. `threads` only splits the mujoco backend's
-# env batch over CPU threads (results identical to the bit), so a cell may resume on another CPU.
-UNHASHED = ("out_dir", "progress", "tensorboard", "keep_checkpoints", "devices", "threads")
+UNHASHED = fields_with_role(TrainConfig, "unhashed")
+"""Fields that do not change what a cell computes: a finished cell stays finished when they change.
+``devices`` only places the same computation on more GPUs (results agree to float tolerance), so a
+cell may resume on a machine with another GPU count; ``threads`` only splits the mujoco backend's
+env batch over CPU threads (results identical to the bit), so a cell may resume on another CPU."""
 
 
 def config_hash(config: Mapping[str, Any]) -> str:
