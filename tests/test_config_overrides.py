@@ -107,3 +107,22 @@ def test_from_dict_round_trips_every_method():
         assert TrainConfig.from_dict(config.to_dict()) == config, method
     with pytest.raises(ConfigError, match="unknown TrainConfig field.s.: bogus; valid: backend"):
         TrainConfig.from_dict({"bogus": 1})
+
+
+def test_a_grid_spec_takes_the_sb3_spellings_and_hashes_the_same_cells():
+    from mjx_vcf.experiments.grid import cells, spec
+
+    def hashes(her: dict) -> list[str]:
+        data = {
+            "name": "aliases",
+            "envs": ["FetchReach"],
+            "methods": ["her", "per"],
+            "seeds": [1],
+            "total_steps": 400,
+            "overrides": {"her": her},
+        }
+        return [c.config_hash for c in cells.plan(spec.spec_from_dict(data))]
+
+    sb3 = hashes({"n_sampled_goal": 2, "goal_selection_strategy": "final"})
+    assert sb3 == hashes({"k": 2, "strategy": "final"})
+    assert sb3 != hashes({"k": 4, "strategy": "final"})

@@ -20,7 +20,6 @@ import dataclasses
 import functools
 import inspect
 import itertools
-import textwrap
 from typing import Any
 
 ROLES: dict[str, str] = {
@@ -92,23 +91,31 @@ def flag_of(f: dataclasses.Field) -> str | None:
 
 
 @functools.cache
+def _class_nodes(path: str) -> dict[str, ast.ClassDef]:
+    """The top-level classes of one source file, parsed once per process (``inspect.getsource``
+    parses the whole module again for every class)."""
+    with open(path, encoding="utf-8") as f:
+        tree = ast.parse(f.read(), filename=path)
+    return {node.name: node for node in tree.body if isinstance(node, ast.ClassDef)}
+
+
+@functools.cache
 def field_docs(cls: type) -> dict[str, str]:
     """``{field name: docstring}`` of a dataclass, from the string literal written under each
     field (PEP 257 attribute docstrings, the form tyro reads too), whitespace folded to single
     spaces. Read from the source, so it is empty where the source is not installed."""
     try:
-        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+        node = _class_nodes(inspect.getsourcefile(cls) or "").get(cls.__name__)
     except (OSError, TypeError, SyntaxError):
         return {}
-    body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
     docs = {}
-    for node, after in itertools.pairwise(body):
+    for field_node, after in itertools.pairwise(node.body if node else []):
         if (
-            isinstance(node, ast.AnnAssign)
-            and isinstance(node.target, ast.Name)
+            isinstance(field_node, ast.AnnAssign)
+            and isinstance(field_node.target, ast.Name)
             and isinstance(after, ast.Expr)
             and isinstance(after.value, ast.Constant)
             and isinstance(after.value.value, str)
         ):
-            docs[node.target.id] = " ".join(after.value.value.split())
+            docs[field_node.target.id] = " ".join(after.value.value.split())
     return docs

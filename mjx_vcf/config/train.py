@@ -1,8 +1,13 @@
 """Every hyperparameter of a training run, in one typed config (paper Table 2 defaults).
 
 ``TrainConfig.for_method("her", env="FetchPush")`` builds a run's config from a named method
-preset; CLI flags (``--set sac.gamma=0.95``) override any field; ``validate()`` runs before any
-compilation and raises :class:`ConfigError` with one clear line naming every problem.
+preset; CLI flags (``--sac.gamma 0.95``, ``--set sac.gamma=0.95``) override any field
+(:mod:`mjx_vcf.config.overrides`); ``validate()`` runs before any compilation and raises
+:class:`ConfigError` with one clear line naming every problem.
+
+Each field carries its roles as metadata (:func:`mjx_vcf.config.fields.field`): which fields only
+the host loop reads, which may differ within a pack, which a ``--resume`` may change and which a
+grid cell's hash leaves out are read from here, not listed by the modules that use them.
 
 Every config reports its problems the same way: ``problems()`` returns one string per problem, and
 ``TrainConfig.problems()`` gathers its own, those of every nested config and the checks across
@@ -189,6 +194,7 @@ class TrainConfig:
     # -- construction ---------------------------------------------------------------------------
     @classmethod
     def for_method(cls, method: str, **overrides: Any) -> TrainConfig:
+        """The method's preset with dotted ``overrides`` applied (unvalidated: call ``validate()``)."""
         if method not in METHODS:
             raise ConfigError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
         base = METHODS[method](cls(method=method))
