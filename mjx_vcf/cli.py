@@ -29,12 +29,6 @@ RESUME_MAY_CHANGE = fields_with_role(TrainConfig, "resume_may_change")
 """Fields a ``--resume`` may change: the horizon (extended only) and fields that change how a run
 is logged, kept or placed, never what it computes (the grid's unhashed fields, plus the horizon)."""
 
-TRAIN_FLAG_NOTES = {
-    "method": "Flags and --set apply on top of the preset.",
-    "seeds": "Comma-separated, e.g. 42,123,999.",
-}
-"""Help text the train flags add to their field's docstring (the method list joins at build time)."""
-
 
 def _flag_overrides(args: argparse.Namespace) -> dict[str, tuple[str, Any]]:
     """``{config field: (the flag as typed, value)}`` of every train flag and ``--set`` given
@@ -49,7 +43,7 @@ def _flag_overrides(args: argparse.Namespace) -> dict[str, tuple[str, Any]]:
 
 def _train_config(args: argparse.Namespace) -> TrainConfig:
     """The run's config: its method's preset (``--method``, default her), then every other flag."""
-    overrides = {k: v for k, (_, v) in _flag_overrides(args).items()}
+    overrides = {field: value for field, (_, value) in _flag_overrides(args).items()}
     method = overrides.pop("method", "her")
     return TrainConfig.for_method(method, **overrides).validate()
 
@@ -345,7 +339,10 @@ def build_parser() -> argparse.ArgumentParser:
         "flag (below, defaults of --method her) and a --set KEY=VALUE; --method presets the her, "
         "sampler, localizer and cf fields, and the flags apply on top.",
     )
-    notes = {**TRAIN_FLAG_NOTES, "method": f"One of: {', '.join(METHODS)}. {TRAIN_FLAG_NOTES['method']}"}
+    notes = {  # what the command line adds to the field docstrings
+        "method": f"One of: {', '.join(METHODS)}; flags and --set apply on top of the preset.",
+        "seeds": "Comma-separated, e.g. 42,123,999.",
+    }
     flags.add_config_flags(t, TrainConfig.for_method("her"), notes)
     t.add_argument(
         "--resume",

@@ -42,7 +42,8 @@ class _ConfigFlag(argparse.Action):
     (a later spelling of the same field wins, as a later ``--set`` does)."""
 
     def __init__(self, option_strings: list[str], dest: str, path: str, negative: str = "", **kw: Any):
-        super().__init__(option_strings, dest, **kw)
+        # No namespace attribute per flag: what was typed is all in GIVEN.
+        super().__init__(option_strings, dest, default=argparse.SUPPRESS, **kw)
         self.path, self.negative = path, negative
 
     def __call__(self, parser, namespace, values, option_string=None) -> None:
@@ -104,7 +105,14 @@ def _add_field(
         for flag in spellings:
             negative = flag.replace(f"--{prefix}", f"--{prefix}no-", 1)
             group.add_argument(
-                flag, negative, action=_ConfigFlag, nargs=0, path=path, negative=negative, help=help_text
+                flag,
+                negative,
+                action=_ConfigFlag,
+                nargs=0,
+                dest=path,
+                path=path,
+                negative=negative,
+                help=help_text,
             )
             help_text = f"alias of {spellings[0]}"
         return
@@ -125,14 +133,13 @@ def add_config_flags(
     parser: argparse.ArgumentParser,
     defaults: Any,
     notes: Mapping[str, str] | None = None,
-    skip: frozenset[str] = frozenset(),
     prefix: str = "",
     title: str = "config fields",
     description: str = "",
 ) -> None:
     """One flag per field of the config dataclass instance ``defaults`` (whose values the help
     shows as defaults), nested configs in one argument group each. ``notes``: text added to a
-    field's help by dotted name; ``skip``: dotted names that get no flag."""
+    field's help by dotted name."""
     notes = notes or {}
     cls = type(defaults)
     docs, hints = fields.field_docs(cls), typing.get_type_hints(cls)
@@ -140,11 +147,9 @@ def add_config_flags(
     nested = []
     for f in dataclasses.fields(cls):
         path, value = prefix + f.name, getattr(defaults, f.name)
-        if path in skip:
-            continue
         if dataclasses.is_dataclass(value):
             nested.append((f, value, docs.get(f.name, "")))
             continue
         _add_field(group, f, hints[f.name], prefix, value, docs.get(f.name, ""), notes.get(path, ""))
     for f, value, doc in nested:
-        add_config_flags(parser, value, notes, skip, f"{prefix}{f.name}.", f"{prefix}{f.name}", doc)
+        add_config_flags(parser, value, notes, f"{prefix}{f.name}.", f"{prefix}{f.name}", doc)

@@ -16,7 +16,8 @@ from typing import Any
 
 import yaml
 
-from mjx_vcf.config.train import TrainConfig, apply_overrides
+from mjx_vcf.config.overrides import apply_overrides
+from mjx_vcf.config.train import TrainConfig
 from mjx_vcf.config.vlm import PROVIDERS
 from mjx_vcf.errors import ConfigError, UserError
 from mjx_vcf.experiments.grid.layout import CELLS_DIR, GRID_FILE, NOT_RUN_VLM, CellStatus, config_hash
