@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from pathlib import Path
 
 import pytest
 
@@ -145,3 +146,11 @@ def test_train_help_is_the_field_docstrings(capsys):
         assert text in folded, text
     assert "``" not in out and ":mod:" not in out
     assert elapsed < 5.0, f"train --help took {elapsed:.1f}s"
+
+
+def test_the_readme_flag_example_builds_its_config():
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    example = "mjx-vcf train --env FetchPush --sac.gamma 0.95 --her.n-sampled-goal 8 --set cf.candidates=8"
+    assert f"`{example}`" in readme
+    config = _config(*example.split()[2:])
+    assert (config.sac.gamma, config.her.k, config.cf.candidates) == (0.95, 8, 8)
