@@ -154,3 +154,14 @@ def test_every_field_has_a_docstring():
     assert fields.field_docs(SACConfig)["gamma"] == "Discount (Fetch-standard)."
     # Folded to one line: the docstring of total_steps spans five source lines.
     assert "\n" not in fields.field_docs(TrainConfig)["total_steps"]
+
+
+def test_a_resume_may_change_the_unhashed_fields_and_the_horizon():
+    """What --resume accepts and what a grid cell's hash ignores are one judgement (a field that
+    does not change what a run computes), apart from the run directory (a resume stays in its
+    own) and the horizon (a resume may extend it; a longer cell is another cell)."""
+    resume = set(fields.fields_with_role(TrainConfig, "resume_may_change"))
+    unhashed = set(fields.fields_with_role(TrainConfig, "unhashed"))
+    assert resume == (unhashed - {"out_dir"}) | {"total_steps"}
+    host_only = set(fields.fields_with_role(TrainConfig, "host_only"))
+    assert unhashed - {"devices", "threads"} <= host_only  # placement changes the program, not the numbers
