@@ -163,7 +163,7 @@ def _unknown(key: str, cls: type, prefix: str) -> str:
 
 def _override(obj: Any, overrides: dict[str, Any], prefix: str) -> Any:
     cls = type(obj)
-    resolved = _resolve(cls, {key.partition(".")[0] for key in overrides})
+    resolved = _resolve(cls, dict.fromkeys(key.partition(".")[0] for key in overrides))  # typed order
     problems = _named_twice(resolved, prefix)  # every bad override, not just the first: one line
     hints = typing.get_type_hints(cls)
     nested: dict[str, dict[str, Any]] = {}
