@@ -21,8 +21,17 @@ from mjx_vcf.config import flags
 from mjx_vcf.config.fields import field_docs, fields_with_role
 from mjx_vcf.config.overrides import apply_overrides, canonical_path
 from mjx_vcf.config.train import TrainConfig
-from mjx_vcf.errors import PREFIX, ConfigError, OneLineParser, UserError, check_output_dir, parse_set
-from mjx_vcf.host import compile_cache
+from mjx_vcf.errors import (
+    PREFIX,
+    ConfigError,
+    OneLineParser,
+    Terminated,
+    UserError,
+    check_output_dir,
+    parse_set,
+    storage_problem,
+)
+from mjx_vcf.host import compile_cache, runlock
 from mjx_vcf.host.runlog import clear_logs, write_text_atomic
 
 RESUME_MAY_CHANGE = fields_with_role(TrainConfig, "resume_may_change")
@@ -86,7 +95,7 @@ def _resume_config(args: argparse.Namespace, saved: TrainConfig) -> TrainConfig:
 
 
 def _claim_run_dir(run_dir: str, overwrite: bool) -> None:
-    """Make ``run_dir`` safe to start a fresh run in.
+    """Make ``run_dir`` (created and locked by this process) safe to start a fresh run in.
 
     A fresh run appends to ``metrics.jsonl``/``eval.csv`` and leaves older checkpoints in place
     (which would then win at ``eval`` and ``--resume``), so a directory that already holds files is
@@ -94,11 +103,10 @@ def _claim_run_dir(run_dir: str, overwrite: bool) -> None:
     only what a run writes: config, logs, checkpoints), or another directory is chosen."""
     from mjx_vcf.host import checkpoint
 
-    check_output_dir(run_dir, "--out")
-    if not os.path.isdir(run_dir) or not os.listdir(run_dir):
+    entries = sorted(e for e in os.listdir(run_dir) if e != runlock.LOCK_FILE)
+    if not entries:
         return
     if not overwrite:
-        entries = sorted(os.listdir(run_dir))
         held = "a run" if "config.json" in entries else f"{len(entries)} file(s)"
         listed = ", ".join(entries[:4]) + (", ..." if len(entries) > 4 else "")
         resume = f"resume it with `mjx-vcf train --resume {run_dir}`, " if "config.json" in entries else ""
@@ -139,25 +147,38 @@ def _trainer(config: TrainConfig, run_dir: str, args: argparse.Namespace) -> Any
     return trainer
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    if args.resume:
-        run_dir = args.resume
-        path, saved = _read_run_config(run_dir, "--resume")
-        try:
-            stored = TrainConfig.from_dict(saved)
-        except ConfigError as e:
-            raise UserError(f"--resume {run_dir}: config.json: {e}") from None
-        config = _resume_config(args, stored)
+def _resume(args: argparse.Namespace) -> dict[str, Any]:
+    """``train --resume``: the run continued with its saved config, under its directory's lock
+    (taken before anything is written: an extended horizon rewrites config.json)."""
+    run_dir = args.resume
+    path, saved = _read_run_config(run_dir, "--resume")
+    try:
+        stored = TrainConfig.from_dict(saved)
+    except ConfigError as e:
+        raise UserError(f"--resume {run_dir}: config.json: {e}") from None
+    config = _resume_config(args, stored)
+    with runlock.holding([run_dir], "--resume"):
+        trainer = _trainer(config, run_dir, args)
+        trainer.refuse_foreign_checkpoints()  # before the run's config.json changes
         if config.total_steps != stored.total_steps:  # the extended horizon is the run's from now on
             write_text_atomic(path, dataclasses.replace(stored, total_steps=config.total_steps).to_json())
-        trainer = _trainer(config, run_dir, args)
         args.run_dir = run_dir  # for main's Ctrl-C line
-        summary = trainer.run(resume=True)
-    else:
-        config = _train_config(args)
-        _claim_run_dir(config.out_dir, args.overwrite)
-        args.run_dir = config.out_dir
-        summary = _trainer(config, config.out_dir, args).run(resume=False)
+        return trainer.run(resume=True)
+
+
+def _fresh(config: TrainConfig, args: argparse.Namespace) -> dict[str, Any]:
+    """A fresh run (``train`` without ``--resume``, ``demo``) in ``config.out_dir``, created and
+    locked before it is checked for an earlier run (``--overwrite`` deletes only under the lock)."""
+    run_dir = config.out_dir
+    check_output_dir(run_dir, "--out")
+    with runlock.holding([run_dir], "--out"):
+        _claim_run_dir(run_dir, args.overwrite)
+        args.run_dir = run_dir  # for main's Ctrl-C line
+        return _trainer(config, run_dir, args).run(resume=False)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    summary = _resume(args) if args.resume else _fresh(_train_config(args), args)
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -181,13 +202,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.backend:
         overrides["backend"] = args.backend
     config = TrainConfig.for_method("her", **overrides).validate()
-    _claim_run_dir(config.out_dir, args.overwrite)
     print(
         f"[demo] SAC+HER on {config.env}, seeds {list(config.seeds)}, {config.total_steps:,} steps/seed -> {config.out_dir}",
         flush=True,
     )
-    args.run_dir = config.out_dir
-    summary = _trainer(config, config.out_dir, args).run(resume=False)
+    summary = _fresh(config, args)
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -229,9 +248,11 @@ def _restore(run_dir: str, check: Callable[[Any], None] | None = None):
     import jax
 
     from mjx_vcf.host import checkpoint
+    from mjx_vcf.host.trainer import CHECKPOINT_MAY_DIFFER
     from mjx_vcf.program.program import Program
 
     config = _load_run(run_dir)
+    checkpoint.refuse_foreign(run_dir, config.to_dict(), CHECKPOINT_MAY_DIFFER)
     program = Program((config,))
     if check is not None:
         check(program)
@@ -412,6 +433,17 @@ def main(argv: list[str] | None = None) -> int:
             hint = f"; nothing was written to {run_dir} yet: run the same command again"
         print(f"mjx-vcf: interrupted{hint}", file=sys.stderr, flush=True)
         return 130
+    except Terminated as e:
+        # SIGTERM where a command stops cleanly (a grid stops its workers first): one line, and
+        # the shell's status for the signal, as for a Ctrl-C.
+        print(f"mjx-vcf: terminated by signal {e.signum}{'; ' + e.hint if e.hint else ''}", file=sys.stderr)
+        return 128 + e.signum
+    except OSError as e:
+        problem = storage_problem(e)
+        if problem is None:
+            raise
+        print(f"{PREFIX}{problem}{_storage_hint(args)}", file=sys.stderr)
+        return 1
     except RuntimeError as e:
         # A diverged run (non-finite values) is no bug either: one line, status 3. Only a run that
         # imported the trainer can raise it, so --help and config errors stay free of JAX imports.
@@ -420,6 +452,21 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"{PREFIX}training diverged: {e}", file=sys.stderr)
         return 3
+
+
+def _storage_hint(args: argparse.Namespace) -> str:
+    """What a run stopped by its storage keeps, and how to continue it."""
+    run_dir = getattr(args, "run_dir", None)
+    if run_dir and os.path.exists(os.path.join(run_dir, "config.json")):
+        return (
+            f"; what was written is kept (the last complete checkpoint included): free space or make "
+            f"it writable, then continue with: mjx-vcf train --resume {shlex.quote(run_dir)}"
+        )
+    if getattr(args, "command", None) == "grid":
+        return (
+            "; every cell keeps its last complete checkpoint: fix the storage and rerun the same grid command"
+        )
+    return ""
 
 
 def _grid_commands(subparsers: Any) -> None:

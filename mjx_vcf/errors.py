@@ -7,6 +7,8 @@ with exit status 2; anything else is a bug and keeps its traceback.
 from __future__ import annotations
 
 import argparse
+import errno
+import math
 import os
 from collections.abc import Sequence
 from typing import NoReturn
@@ -20,6 +22,42 @@ class UserError(Exception):
 
 class ConfigError(ValueError):
     """A user-facing configuration problem (printed without a traceback by the CLI)."""
+
+
+class Terminated(Exception):
+    """The process received a termination signal (SIGTERM from ``timeout``, a scheduler, a user)
+    where it stops cleanly; the CLI prints one line and exits with the shell's status for it."""
+
+    def __init__(self, signum: int, hint: str = ""):
+        self.signum, self.hint = signum, hint
+        super().__init__(f"signal {signum}")
+
+
+STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG})
+"""``OSError`` numbers of a run folder that cannot take what is written to it (full, over quota,
+read-only, not permitted): a machine's state, printed as one line, never a bug's traceback."""
+
+
+def storage_errno(error: BaseException) -> int | None:
+    """The :data:`STORAGE_ERRNOS` number behind ``error`` (an ``OSError``, its causes, or the text
+    of a library's own error: tensorstore's carry no errno), or None for any other error."""
+    seen: BaseException | None = error
+    while seen is not None:
+        if isinstance(seen, OSError) and seen.errno in STORAGE_ERRNOS:
+            return seen.errno
+        seen = seen.__cause__ or seen.__context__
+    text = str(error)
+    return next((code for code in sorted(STORAGE_ERRNOS) if os.strerror(code) in text), None)
+
+
+def storage_problem(error: BaseException) -> str | None:
+    """One line (the file and the system's reason) for an error of the storage, or None."""
+    code = storage_errno(error)
+    if code is None:
+        return None
+    filename = getattr(error, "filename", None)
+    reason = getattr(error, "strerror", None) or os.strerror(code)
+    return f"{filename}: {reason}" if filename else reason
 
 
 def raise_problems(problems: Sequence[str]) -> None:
@@ -58,6 +96,23 @@ def check_output_dir(path: str, flag: str) -> None:
         parent = os.path.dirname(parent)
     if not os.path.isdir(parent) or not os.access(parent, os.W_OK | os.X_OK):
         raise UserError(f"{flag} {path}: {parent} is not a writable directory")
+
+
+def make_output_dir(path: str, flag: str) -> None:
+    """:func:`check_output_dir`, then create ``path``: a place no check can foresee (``/proc``,
+    a read-only mount seen as writable by root) fails here as one line, before anything runs."""
+    check_output_dir(path, flag)
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"{flag} {path}: cannot create it ({e.strerror or e})") from None
+
+
+def check_seconds(value: float | None, flag: str) -> None:
+    """Raise UserError unless ``value`` (when given) is a finite number of seconds > 0: ``nan``
+    compares false with everything and would pass a plain ``<= 0`` test."""
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise UserError(f"{flag} must be a finite number of seconds > 0, got {value}")
 
 
 def parse_set(items: list[str]) -> dict[str, str]:

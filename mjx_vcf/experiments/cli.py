@@ -9,12 +9,14 @@ the trainer: :func:`cmd_grid` imports the runner when a grid actually runs, so `
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import time
 from typing import Any
 
-from mjx_vcf.errors import UserError, check_output_dir, parse_set
+from mjx_vcf.errors import UserError, check_seconds, make_output_dir, parse_set
 from mjx_vcf.experiments.grid.spec import load_spec
+from mjx_vcf.experiments.grid.workers import die_with_parent
 from mjx_vcf.experiments.report.report import build_report
 from mjx_vcf.host import compile_cache
 
@@ -26,11 +28,16 @@ def cmd_grid(args: argparse.Namespace) -> int:
         "base_url": args.vlm_base_url,
         "cassette_dir": args.vlm_cassette_dir,
     }
+    die_with_parent()  # a --jobs worker: never outlive the grid that launched it
     spec = load_spec(args.spec, vlm=vlm, overrides=parse_set(args.set or []))
     out_dir = args.out or os.path.join("results", spec.name)
-    check_output_dir(out_dir, "--out")
     if args.jobs < 1:
         raise UserError(f"--jobs must be >= 1, got {args.jobs}")
+    for flag, value in (("--time-limit", args.time_limit), ("--stop-after", args.stop_after)):
+        check_seconds(value, flag)
+    if args.deadline is not None and not math.isfinite(args.deadline):
+        raise UserError(f"--deadline must be a finite time, got {args.deadline}")
+    make_output_dir(out_dir, "--out")
     # The persistent compilation cache of this process, before anything compiles; the workers
     # share it.
     cache = compile_cache.enable(args.compile_cache)
@@ -47,8 +54,6 @@ def cmd_grid(args: argparse.Namespace) -> int:
             worker_args += [flag, value]
     for item in args.set or []:
         worker_args += ["--set", item]
-    if args.time_limit is not None and args.time_limit <= 0:
-        raise UserError(f"--time-limit must be > 0 seconds, got {args.time_limit}")
     deadline = args.deadline if args.time_limit is None else time.time() + args.time_limit
     if deadline is not None:  # one absolute deadline for the whole grid, workers included
         worker_args += ["--deadline", repr(deadline)]

@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 from mjx_vcf.config.train import ConfigError, TrainConfig
-from mjx_vcf.host import checkpoint
+from mjx_vcf.host import checkpoint, runlock
 from mjx_vcf.host.runlog import (
     RunLogger,
     plot_learning_curve,
@@ -33,7 +33,13 @@ from mjx_vcf.host.runlog import (
 from mjx_vcf.host.vlm_channel import HostVLMChannel
 from mjx_vcf.program import distributed
 from mjx_vcf.program.health import check_finite, check_health
-from mjx_vcf.program.program import Program, Progress, committed
+from mjx_vcf.program.program import HOST_ONLY_FIELDS, Program, Progress, committed
+
+CHECKPOINT_MAY_DIFFER = frozenset(HOST_ONLY_FIELDS) | {"threads", "devices"}
+"""Config fields in which a checkpoint's stored config may differ from the run that resumes it:
+what only the host loop reads (schedule, logs, files), and where the same computation is placed
+(``devices``: the checkpoint holds the real states, whatever the mesh; ``threads``: bit-identical
+results). Any other difference means the checkpoint holds another computation's numbers."""
 
 
 def _last_logged_success(run_dir: str) -> list[float] | None:
@@ -202,6 +208,13 @@ class Trainer:
         self._last_saved = int(progress.env_steps)
         self._save_s = time.time() - t0
 
+    def refuse_foreign_checkpoints(self) -> None:
+        """Raise :class:`~mjx_vcf.host.checkpoint.ForeignCheckpoint` (one line naming the fields)
+        if a run directory holds a checkpoint saved by another config than its run's, beyond
+        :data:`CHECKPOINT_MAY_DIFFER`; nothing is read into the program and nothing is deleted."""
+        for c, d in zip(self.configs, self.run_dirs, strict=True):
+            checkpoint.refuse_foreign(d, c.to_dict(), CHECKPOINT_MAY_DIFFER)
+
     def _restore(self, states: tuple, progress: Progress) -> tuple[tuple, Progress, int, float] | None:
         """(states, progress, eval_index, wall_s) from the newest round that every run of the
         program has a usable checkpoint of; None (start afresh) if there is none."""
@@ -219,7 +232,7 @@ class Trainer:
                     continue  # already restored at the round the pack resumes from
                 abstract = checkpoint.abstract({"states": g.layout.real_states(s), "progress": progress})
                 try:
-                    got[i] = checkpoint.restore_latest(d, abstract, max_step=max_step)
+                    got[i] = checkpoint.restore_latest(d, abstract, max_step=max_step, writer=True)
                 except checkpoint.NoCheckpointError as e:  # killed before its first checkpoint completed
                     print(f"[train] {e}: starting {', '.join(self.run_dirs)} from the beginning",
                           file=sys.stderr, flush=True)  # fmt: skip
@@ -249,8 +262,19 @@ class Trainer:
         self.stopped_at_deadline = False
         # The channel first: its preflight refuses a rejected key before the run dir is touched.
         channel = HostVLMChannel(self.program.groups[0]) if self.program.host_vlm else None
-        for d in self.run_dirs:
-            os.makedirs(d, exist_ok=True)
+        try:
+            with runlock.holding(self.run_dirs):  # one writer per run directory
+                if resume:
+                    self.refuse_foreign_checkpoints()
+                return self._train(channel, resume, deadline)
+        finally:
+            if channel is not None:
+                channel.close()
+
+    def _train(
+        self, channel: HostVLMChannel | None, resume: bool, deadline: float | None
+    ) -> dict[str, Any] | list[dict[str, Any]]:
+        """:meth:`run`'s body, with the run directories locked."""
         logs = [
             RunLogger(d, c.seeds, tensorboard=c.tensorboard, progress=c.progress)
             for c, d in zip(self.configs, self.run_dirs, strict=True)
@@ -279,8 +303,6 @@ class Trainer:
             restore_warnings()
             for log in logs:
                 log.close()
-            if channel is not None:
-                channel.close()
         wall = attempt.wall()
         if self.stopped_at_deadline:  # resumable and unfinished: no summary.json, so no "done"
             return self._one_or_all(self._stopped(progress, wall))

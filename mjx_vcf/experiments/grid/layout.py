@@ -15,6 +15,7 @@ import os
 from collections.abc import Mapping
 from typing import Any
 
+from mjx_vcf.config.compare import field_diff
 from mjx_vcf.config.fields import fields_with_role
 from mjx_vcf.config.train import TrainConfig
 from mjx_vcf.errors import UserError
@@ -32,6 +33,8 @@ NOT_RUN_VLM = "not run: needs a VLM provider"
 """The status text of a cell that needs a VLM when no usable provider is configured."""
 STOPPED = "stopped"
 """Outcome prefix of a cell its time limit stopped at a checkpoint (partial, not failed)."""
+BUSY = "skipped: being written by"
+"""Outcome prefix of a cell another live process holds (mjx_vcf.host.runlock): left to it, not failed."""
 
 UNHASHED = fields_with_role(TrainConfig, "unhashed")
 """Fields that do not change what a cell computes: a finished cell stays finished when they change.
@@ -49,7 +52,8 @@ def config_hash(config: Mapping[str, Any]) -> str:
 @dataclasses.dataclass(frozen=True)
 class CellStatus:
     status: str
-    """'done', 'partial', 'pending', 'changed', 'failed' or 'not-run-needs-VLM'."""
+    """'done', 'partial', 'pending', 'changed', 'damaged' (config.json unreadable), 'failed' or
+    'not-run-needs-VLM'."""
     detail: str = ""
 
 
@@ -61,7 +65,7 @@ def read_runs(run_dir: str) -> list[dict[str, Any]]:
 
 def is_failure(outcome: str) -> bool:
     """Whether an invocation record's outcome is a failure (a time-limit stop is not one)."""
-    return outcome != "done" and not outcome.startswith(STOPPED)
+    return outcome != "done" and not outcome.startswith((STOPPED, BUSY))
 
 
 def read_json(path: str) -> Any:
@@ -69,18 +73,9 @@ def read_json(path: str) -> Any:
         return json.load(f)
 
 
-def config_diff(old: Mapping[str, Any], new: Mapping[str, Any], prefix: str = "") -> list[str]:
+def config_diff(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
     """The fields (dotted) in which two config dicts differ, ``key: old -> new``, bookkeeping fields aside."""
-    out = []
-    for key in sorted(set(old) | set(new)):
-        if key in UNHASHED and not prefix:
-            continue
-        a, b = old.get(key, "<absent>"), new.get(key, "<absent>")
-        if isinstance(a, Mapping) and isinstance(b, Mapping):
-            out += config_diff(a, b, f"{prefix}{key}.")
-        elif json.dumps(a, sort_keys=True) != json.dumps(b, sort_keys=True):
-            out.append(f"{prefix}{key}: {json.dumps(a)} -> {json.dumps(b)}")
-    return out
+    return field_diff(old, new, UNHASHED)
 
 
 def cell_status(run_dir: str, expected_hash: str, reason: str = "") -> CellStatus:
@@ -90,7 +85,15 @@ def cell_status(run_dir: str, expected_hash: str, reason: str = "") -> CellStatu
     cfg_path = os.path.join(run_dir, "config.json")
     if not os.path.exists(cfg_path):
         return CellStatus("pending")
-    stored = config_hash(read_json(cfg_path))
+    try:
+        stored_config = read_json(cfg_path)
+    except (OSError, ValueError) as e:  # written atomically by the trainer: torn means damaged
+        return CellStatus("damaged", f"config.json is unreadable ({e})")
+    if not isinstance(stored_config, dict):
+        return CellStatus(
+            "damaged", f"config.json is not a run config (a JSON {type(stored_config).__name__})"
+        )
+    stored = config_hash(stored_config)
     if stored != expected_hash:
         return CellStatus("changed", f"stored config {stored} != spec {expected_hash}")
     if read_summary(run_dir) is not None:

@@ -36,6 +36,7 @@ import jax
 from mjx_vcf.errors import UserError
 from mjx_vcf.experiments.grid.cells import Cell, plan, select, shard, status_line, write_plan
 from mjx_vcf.experiments.grid.layout import (
+    BUSY,
     ERROR_FILE,
     RUNS_FILE,
     STOPPED,
@@ -48,7 +49,7 @@ from mjx_vcf.experiments.grid.layout import (
 )
 from mjx_vcf.experiments.grid.spec import GridSpec
 from mjx_vcf.experiments.grid.workers import LAUNCH_CUTOFF, run_parallel
-from mjx_vcf.host import checkpoint
+from mjx_vcf.host import checkpoint, runlock
 from mjx_vcf.host.runlog import clear_logs, format_seconds, write_json_atomic, write_text_atomic
 from mjx_vcf.host.trainer import Trainer
 from mjx_vcf.program.packing import pack_key
@@ -104,8 +105,23 @@ def run_pack(
 ) -> list[dict[str, Any]]:
     """Train (or resume) ``cells`` -- one cell, or a pack (:func:`make_packs`) as one packed
     Program; one invocation record per cell, appended to each cell's grid_runs.json.
-    ``deadline``: see ``Trainer.run`` (the cells then stay partial, outcome ``stopped ...``)."""
+    ``deadline``: see ``Trainer.run`` (the cells then stay partial, outcome ``stopped ...``).
+    The cells' run directories are locked first (mjx_vcf.host.runlock): when another live process
+    holds one, nothing is written and the records say so (outcome ``skipped: being written ...``)."""
     run_dirs = [os.path.join(out_dir, c.dir) for c in cells]
+    try:
+        with runlock.holding(run_dirs, "cell"):
+            return _run_locked(cells, run_dirs, quiet, deadline)
+    except runlock.RunBusy as e:
+        outcome = f"{BUSY} process {e.pid} ({e.run_dir})"
+        print(f"[grid] {', '.join(c.id for c in cells)}: {outcome}", flush=True)
+        return [{"outcome": outcome, "action": "skipped", "wall_s": 0.0} for _ in cells]
+
+
+def _run_locked(
+    cells: Sequence[Cell], run_dirs: Sequence[str], quiet: bool, deadline: float | None
+) -> list[dict[str, Any]]:
+    """:func:`run_pack`'s body, with the cells' run directories locked."""
     statuses = [cell_status(d, c.config_hash, c.reason) for c, d in zip(cells, run_dirs, strict=True)]
     # A pack resumes from the newest round every member has; members without a checkpoint make
     # the whole pack start afresh (the trainer then drops their logs itself).
@@ -148,6 +164,14 @@ def run_pack(
     return [dict(record) for _ in run_dirs]
 
 
+def busy_cells(cells: Sequence[Cell], out_dir: str) -> dict[int, int]:
+    """``{cell index: pid}`` of the cells whose run directory another live process is writing
+    (a second grid on the same folder, or workers of one whose parent was killed): they are left
+    to it, never trained beside it."""
+    pids = {c.index: runlock.holder(os.path.join(out_dir, c.dir)) for c in cells}
+    return {i: pid for i, pid in pids.items() if pid is not None}
+
+
 def run_grid(
     spec: GridSpec,
     out_dir: str,
@@ -187,6 +211,12 @@ def run_grid(
             counts[s.status] = counts.get(s.status, 0) + 1
         print("[grid] " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
         return 0
+    damaged = [c for c in chosen if statuses[c.index].status == "damaged"]
+    if damaged:
+        raise UserError(
+            ", ".join(f"{os.path.join(out_dir, c.dir)}: {statuses[c.index].detail}" for c in damaged)
+            + ". Restore the file, or delete the cell's directory to rerun it."
+        )
     changed = [c for c in chosen if statuses[c.index].status == "changed"]
     if changed:
         lines = []
@@ -202,7 +232,8 @@ def run_grid(
             + ". Delete those directories to rerun them, or use another --out."
         )
     write_plan(spec, cells, out_dir)
-    todo = [c for c in chosen if c.runnable and statuses[c.index].status != "done"]
+    busy = busy_cells([c for c in chosen if c.runnable and statuses[c.index].status != "done"], out_dir)
+    todo = [c for c in chosen if c.runnable and statuses[c.index].status != "done" and c.index not in busy]
     print(
         f"[grid] {spec.name}: {len(chosen)} cells selected, {len(todo)} to train, "
         f"{sum(statuses[c.index].status == 'done' for c in chosen)} done, "
@@ -213,6 +244,9 @@ def run_grid(
     for i, c in enumerate(chosen, 1):
         if not c.runnable or statuses[c.index].status == "done":
             print(f"[grid] {status_line(i, len(chosen), c, statuses[c.index])} -> skipped", flush=True)
+        elif c.index in busy:
+            line = status_line(i, len(chosen), c, statuses[c.index])
+            print(f"[grid] {line} -> {BUSY} process {busy[c.index]}", flush=True)
     # Units of work: one cell each, or with --pack the cells that share one Program.
     units = make_packs(todo, statuses) if pack else [[c] for c in todo]
     # No cell starts after --stop-after or the --time-limit deadline (an absolute time for both

@@ -3,11 +3,13 @@ once, watched until they exit, and stopped (SIGTERM, then SIGKILL) when the grid
 
 Each worker resumes and records exactly as a sequential run does; this module only launches them,
 reads back the outcome each one recorded in its cells' ``grid_runs.json``, and makes sure none is
-orphaned.
+orphaned: a grid that is stopped stops its workers, and one that is killed (SIGKILL, which it
+cannot catch) takes them with it (:func:`die_with_parent`, in each worker).
 """
 
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
 import subprocess
@@ -17,14 +19,46 @@ import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from mjx_vcf.errors import Terminated
 from mjx_vcf.experiments.grid.cells import Cell, status_line
-from mjx_vcf.experiments.grid.layout import CellStatus, is_failure, read_runs
+from mjx_vcf.experiments.grid.layout import BUSY, CellStatus, is_failure, read_runs
+from mjx_vcf.host import runlock
 from mjx_vcf.host.runlog import format_seconds
 
 WORKER_LOG = "grid_worker.log"
 """A worker's stdout and stderr, in the directory of the first cell it trains."""
 LAUNCH_CUTOFF = "--stop-after / --time-limit reached"
 """Why no further cell is started (sequential runs and workers alike)."""
+PARENT_ENV = "MJX_VCF_GRID_PARENT"
+"""Set in a worker's environment to the pid of the grid that launched it."""
+PR_SET_PDEATHSIG = 1
+"""prctl(2) option: the signal the kernel sends this process when its parent dies."""
+
+
+def die_with_parent() -> None:
+    """In a grid worker (``PARENT_ENV`` set): end this process when the grid that launched it
+    dies, SIGKILL included, which the grid cannot pass on. Otherwise an orphaned worker keeps
+    training and races the next grid for its cells. On Linux the kernel does it
+    (``PR_SET_PDEATHSIG``: SIGKILL, as the grid's own death was; checkpoints survive kills);
+    elsewhere a thread watches the parent pid. A grid that died before this call is caught by the
+    parent pid check after it."""
+    parent = os.environ.pop(PARENT_ENV, None)
+    if parent is None or not parent.isdigit():
+        return
+    watched = False
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        watched = libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0
+    if not watched:
+        threading.Thread(target=_watch_parent, args=(int(parent),), daemon=True).start()
+    if os.getppid() != int(parent):
+        os._exit(128 + signal.SIGKILL)
+
+
+def _watch_parent(parent: int) -> None:
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(128 + signal.SIGKILL)
 
 
 def run_parallel(
@@ -51,12 +85,12 @@ def run_parallel(
     and resumes / records exactly as a sequential run does; its output goes to
     ``<first cell>/grid_worker.log``. Workers do not preallocate GPU memory
     (XLA_PYTHON_CLIENT_PREALLOCATE=false unless the caller set a memory policy)."""
-    env = dict(os.environ)
+    env = {**os.environ, PARENT_ENV: str(os.getpid())}
     if "XLA_PYTHON_CLIENT_MEM_FRACTION" not in env:
         env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     position = {c.index: i for i, c in enumerate(chosen, 1)}
     queue = [list(u) for u in units]
-    running: dict[int, tuple[list[Cell], Any, Any, float]] = {}
+    running: dict[int, tuple[list[Cell], Any, Any, float, list[int]]] = {}
     # A SIGTERM (a job's `timeout`, a scheduler) must not orphan the workers: orphans keep training
     # and would race a relaunched grid for the same run directories. Turn it into an exception so
     # the `finally` below stops them; each resumes from its last checkpoint on the next launch.
@@ -80,16 +114,12 @@ def run_parallel(
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
-        stop_workers([proc for _, proc, _, _ in running.values()])
+        stop_workers([proc for _, proc, _, _, _ in running.values()])
     return failed
 
 
-class GridTerminated(Exception):
-    """The grid process received SIGTERM."""
-
-
 def _raise_terminated(signum: int, frame: Any) -> None:
-    raise GridTerminated(f"signal {signum}")
+    raise Terminated(signum, "rerun the same grid command to resume its cells from their checkpoints")
 
 
 def stop_workers(procs: Sequence[Any], grace_s: float = 10.0) -> None:
@@ -110,7 +140,7 @@ def stop_workers(procs: Sequence[Any], grace_s: float = 10.0) -> None:
 
 def _drive_workers(
     queue: list[list[Cell]],
-    running: dict[int, tuple[list[Cell], Any, Any, float]],
+    running: dict[int, tuple[list[Cell], Any, Any, float, list[int]]],
     position: Mapping[int, int],
     n_chosen: int,
     statuses: Mapping[int, CellStatus],
@@ -134,8 +164,14 @@ def _drive_workers(
                 queue.clear()
                 break
             unit = queue.pop(0)
+            holders = [runlock.holder(os.path.join(out_dir, c.dir)) for c in unit]
+            if any(pid is not None for pid in holders):  # taken since the grid was planned
+                pid = next(p for p in holders if p is not None)
+                print(f"[grid] {', '.join(c.id for c in unit)}: {BUSY} process {pid}", flush=True)
+                continue
             for c in unit:
                 os.makedirs(os.path.join(out_dir, c.dir), exist_ok=True)
+            before = [len(read_runs(os.path.join(out_dir, c.dir))) for c in unit]
             log_path = os.path.join(out_dir, unit[0].dir, WORKER_LOG)
             log = open(log_path, "a")  # noqa: SIM115 (closed when the worker exits)
             only = ",".join([*(f"method={c.method}" for c in unit), f"env={unit[0].env}"])
@@ -144,7 +180,7 @@ def _drive_workers(
                 "--only", only, "--no-report", "--quiet", *(["--pack"] if pack else []),
             ]  # fmt: skip
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
-            running[proc.pid] = (unit, proc, log, time.time())
+            running[proc.pid] = (unit, proc, log, time.time(), before)
             for c in unit:
                 print(
                     f"[grid] {status_line(position[c.index], n_chosen, c, statuses[c.index])} -> worker "
@@ -153,19 +189,15 @@ def _drive_workers(
                     flush=True,
                 )
         time.sleep(0.5)
-        for pid, (unit, proc, log, t0) in list(running.items()):
+        for pid, (unit, proc, log, t0, before) in list(running.items()):
             code = proc.poll()
             if code is None:
                 continue
             log.close()
             del running[pid]
-            for c in unit:
+            for c, n_before in zip(unit, before, strict=True):
                 records = read_runs(os.path.join(out_dir, c.dir))
-                outcome = (
-                    records[-1]["outcome"] if records else f"failed: worker exited {code} before training"
-                )
-                if code != 0 and outcome == "done":
-                    outcome = f"failed: worker exited {code}"
+                outcome = _worker_outcome(records[n_before:], code)
                 if is_failure(outcome):
                     failed += 1
                 print(
@@ -174,3 +206,13 @@ def _drive_workers(
                     flush=True,
                 )
     return failed
+
+
+def _worker_outcome(new_records: list[dict[str, Any]], code: int) -> str:
+    """A cell's outcome from the records its worker added (none: it never trained the cell)."""
+    if not new_records:
+        if code == 0:  # the worker found the cell locked by another live process
+            return f"{BUSY} another process (see the worker's log)"
+        return f"failed: worker exited {code} before training"
+    outcome = new_records[-1]["outcome"]
+    return f"failed: worker exited {code}" if code != 0 and outcome == "done" else outcome

@@ -138,7 +138,7 @@ def load_cell(out_dir: str, cell: Mapping[str, Any]) -> CellResult:
         np.zeros((0, len(cell["seeds"]))),
         list(cell["seeds"]),
     )
-    if st.status in ("not-run-needs-VLM", "pending", "changed") or not os.path.exists(
+    if st.status in ("not-run-needs-VLM", "pending", "changed", "damaged") or not os.path.exists(
         os.path.join(run_dir, "metrics.jsonl")
     ):
         return res
