@@ -31,7 +31,9 @@ LONG = 1_000_000
 """env steps/seed of a holder: it is killed long before it could finish."""
 
 
-def _until(condition: Callable[[], bool], timeout: float, what: str, proc: subprocess.Popen | None = None) -> None:
+def _until(
+    condition: Callable[[], bool], timeout: float, what: str, proc: subprocess.Popen | None = None
+) -> None:
     deadline = time.monotonic() + timeout
     while not condition():
         if proc is not None and proc.poll() is not None:
@@ -67,7 +69,9 @@ def _snapshot(run_dir: Path) -> dict[str, bytes]:
 
 def test_a_live_run_refuses_a_second_writer_and_a_kill_frees_it(tmp_path, capsys):
     run_dir = tmp_path / "run"
-    holder = _child(["train", *TINY_TRAIN, "--steps", str(LONG), "--out", str(run_dir)], tmp_path / "holder.log")
+    holder = _child(
+        ["train", *TINY_TRAIN, "--steps", str(LONG), "--out", str(run_dir)], tmp_path / "holder.log"
+    )
     try:
         _until(lambda: (run_dir / "config.json").exists(), 120, "the holder wrote config.json", holder)
         assert runlock.holder(str(run_dir)) == holder.pid
@@ -92,7 +96,10 @@ def test_a_live_run_refuses_a_second_writer_and_a_kill_frees_it(tmp_path, capsys
     )
 
 
-LOCKER = "import sys, time; from mjx_vcf.host import runlock; runlock.acquire(sys.argv[1]); print('held', flush=True); time.sleep(600)"  # noqa: E501
+LOCKER = (
+    "import sys, time; from mjx_vcf.host import runlock; runlock.acquire(sys.argv[1]); "
+    "print('held', flush=True); time.sleep(600)"
+)
 """A second process holding a run directory's lock (what a live train or grid worker does)."""
 
 
@@ -102,11 +109,26 @@ def test_a_second_grid_skips_a_cell_another_process_writes(tmp_path, capsys, job
     out = tmp_path / "out"
     cell = out / "cells" / "FetchReach" / "her"
     locker = subprocess.Popen(
-        [sys.executable, "-c", LOCKER, str(cell)], stdout=subprocess.PIPE, text=True, env=child_env(), cwd=ROOT
+        [sys.executable, "-c", LOCKER, str(cell)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=child_env(),
+        cwd=ROOT,
     )
     try:
         assert locker.stdout is not None and locker.stdout.readline().strip() == "held"
-        argv = ["grid", spec, "--out", str(out), "--only", "method=her", "--jobs", jobs, "--no-report", "--quiet"]
+        argv = [
+            "grid",
+            spec,
+            "--out",
+            str(out),
+            "--only",
+            "method=her",
+            "--jobs",
+            jobs,
+            "--no-report",
+            "--quiet",
+        ]
         assert main(argv) == 0
         text = capsys.readouterr().out
         assert f"skipped: being written by process {locker.pid}" in text, text
