@@ -158,8 +158,8 @@ def _resume(args: argparse.Namespace) -> dict[str, Any]:
         raise UserError(f"--resume {run_dir}: config.json: {e}") from None
     config = _resume_config(args, stored)
     with runlock.holding([run_dir], "--resume"):
+        _refuse_foreign(run_dir, config)  # before the run's config.json changes
         trainer = _trainer(config, run_dir, args)
-        trainer.refuse_foreign_checkpoints()  # before the run's config.json changes
         if config.total_steps != stored.total_steps:  # the extended horizon is the run's from now on
             write_text_atomic(path, dataclasses.replace(stored, total_steps=config.total_steps).to_json())
         args.run_dir = run_dir  # for main's Ctrl-C line
@@ -241,6 +241,15 @@ def _load_run(run_dir: str) -> TrainConfig:
         raise UserError(f"{run_dir}: config.json: {e}") from None
 
 
+def _refuse_foreign(run_dir: str, config: TrainConfig) -> None:
+    """One line (a ForeignCheckpoint) if ``run_dir`` holds a checkpoint of another config than
+    ``config``; before anything is built, so that nothing is printed or written first."""
+    from mjx_vcf.host import checkpoint
+    from mjx_vcf.host.trainer import CHECKPOINT_MAY_DIFFER
+
+    checkpoint.refuse_foreign(run_dir, config.to_dict(), CHECKPOINT_MAY_DIFFER)
+
+
 def _restore(run_dir: str, check: Callable[[Any], None] | None = None):
     """(config, program, states, progress, jax) of a run's newest checkpoint (``states``: the
     run's own, not the program's tuple of one); ``check(program)`` runs before anything is
@@ -248,11 +257,10 @@ def _restore(run_dir: str, check: Callable[[Any], None] | None = None):
     import jax
 
     from mjx_vcf.host import checkpoint
-    from mjx_vcf.host.trainer import CHECKPOINT_MAY_DIFFER
     from mjx_vcf.program.program import Program
 
     config = _load_run(run_dir)
-    checkpoint.refuse_foreign(run_dir, config.to_dict(), CHECKPOINT_MAY_DIFFER)
+    _refuse_foreign(run_dir, config)
     program = Program((config,))
     if check is not None:
         check(program)
