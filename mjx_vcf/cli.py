@@ -94,8 +94,9 @@ def _resume_config(args: argparse.Namespace, saved: TrainConfig) -> TrainConfig:
     return config.validate()
 
 
-def _claim_run_dir(run_dir: str, overwrite: bool) -> None:
-    """Make ``run_dir`` (created and locked by this process) safe to start a fresh run in.
+def _claim_run_dir(run_dir: str, overwrite: bool, clear: bool = True) -> None:
+    """Make ``run_dir`` (locked by this process) safe to start a fresh run in; ``clear=False``
+    only checks, before the lock file is created (a refused directory stays as it was).
 
     A fresh run appends to ``metrics.jsonl``/``eval.csv`` and leaves older checkpoints in place
     (which would then win at ``eval`` and ``--resume``), so a directory that already holds files is
@@ -103,8 +104,10 @@ def _claim_run_dir(run_dir: str, overwrite: bool) -> None:
     only what a run writes: config, logs, checkpoints), or another directory is chosen."""
     from mjx_vcf.host import checkpoint
 
-    entries = sorted(e for e in os.listdir(run_dir) if e != runlock.LOCK_FILE)
-    if not entries:
+    entries = (
+        sorted(e for e in os.listdir(run_dir) if e != runlock.LOCK_FILE) if os.path.isdir(run_dir) else []
+    )
+    if not entries or (overwrite and not clear):
         return
     if not overwrite:
         held = "a run" if "config.json" in entries else f"{len(entries)} file(s)"
@@ -166,13 +169,19 @@ def _resume(args: argparse.Namespace) -> dict[str, Any]:
         return trainer.run(resume=True)
 
 
-def _fresh(config: TrainConfig, args: argparse.Namespace) -> dict[str, Any]:
+def _fresh(config: TrainConfig, args: argparse.Namespace, banner: str = "") -> dict[str, Any]:
     """A fresh run (``train`` without ``--resume``, ``demo``) in ``config.out_dir``, created and
     locked before it is checked for an earlier run (``--overwrite`` deletes only under the lock)."""
     run_dir = config.out_dir
     check_output_dir(run_dir, "--out")
+    pid = runlock.holder(run_dir)
+    if pid is not None:  # a live writer is named before the directory's content is judged
+        raise runlock.RunBusy(run_dir, pid or None, "--out")
+    _claim_run_dir(run_dir, args.overwrite, clear=False)
     with runlock.holding([run_dir], "--out"):
-        _claim_run_dir(run_dir, args.overwrite)
+        _claim_run_dir(run_dir, args.overwrite)  # again under the lock: a writer may have come between
+        if banner:  # once the directory is the run's: a refusal prints only its one line
+            print(banner, flush=True)
         args.run_dir = run_dir  # for main's Ctrl-C line
         return _trainer(config, run_dir, args).run(resume=False)
 
@@ -202,11 +211,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.backend:
         overrides["backend"] = args.backend
     config = TrainConfig.for_method("her", **overrides).validate()
-    print(
-        f"[demo] SAC+HER on {config.env}, seeds {list(config.seeds)}, {config.total_steps:,} steps/seed -> {config.out_dir}",
-        flush=True,
-    )
-    summary = _fresh(config, args)
+    banner = f"[demo] SAC+HER on {config.env}, seeds {list(config.seeds)}, {config.total_steps:,} steps/seed -> {config.out_dir}"
+    summary = _fresh(config, args, banner)
     print(json.dumps(summary, indent=2))
     return 0
 

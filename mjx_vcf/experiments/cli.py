@@ -14,7 +14,7 @@ import os
 import time
 from typing import Any
 
-from mjx_vcf.errors import UserError, check_seconds, make_output_dir, parse_set
+from mjx_vcf.errors import UserError, check_output_dir, check_seconds, make_output_dir, parse_set
 from mjx_vcf.experiments.grid.spec import load_spec
 from mjx_vcf.experiments.grid.workers import die_with_parent
 from mjx_vcf.experiments.report.report import build_report
@@ -37,7 +37,8 @@ def cmd_grid(args: argparse.Namespace) -> int:
         check_seconds(value, flag)
     if args.deadline is not None and not math.isfinite(args.deadline):
         raise UserError(f"--deadline must be a finite time, got {args.deadline}")
-    make_output_dir(out_dir, "--out")
+    # Created now (a dry run only checks): a place no check foresees (/proc) fails as one line.
+    (check_output_dir if args.dry_run else make_output_dir)(out_dir, "--out")
     # The persistent compilation cache of this process, before anything compiles; the workers
     # share it.
     cache = compile_cache.enable(args.compile_cache)
