@@ -1,8 +1,11 @@
 """``mjx-vcf`` command line: train, eval, rollout (and the benchmark/grid commands as they land).
 
-User errors (bad flags, unknown names, invalid values, missing run directories) print one line
+User errors (bad flags, unknown names, invalid values, missing run directories, a run directory
+another live process is writing, a checkpoint of another config) print one line
 ``mjx-vcf: error: ...`` and exit with status 2 — no traceback, and before any compilation. A run
-stopped by non-finite values (``TrainingDiverged``) prints one line and exits with status 3.
+stopped by non-finite values (``TrainingDiverged``) prints one line and exits with status 3; one
+stopped by its storage (full, read-only) prints one line and exits with status 1; a grid stopped
+by SIGTERM prints one line and exits with status 143.
 """
 
 from __future__ import annotations
