@@ -20,6 +20,7 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
+from mjx_vcf.config.fields import fields_with_role
 from mjx_vcf.config.train import ConfigError, TrainConfig
 from mjx_vcf.host import checkpoint, runlock
 from mjx_vcf.host.runlog import (
@@ -33,13 +34,16 @@ from mjx_vcf.host.runlog import (
 from mjx_vcf.host.vlm_channel import HostVLMChannel
 from mjx_vcf.program import distributed
 from mjx_vcf.program.health import check_finite, check_health
-from mjx_vcf.program.program import HOST_ONLY_FIELDS, Program, Progress, committed
+from mjx_vcf.program.program import Program, Progress, committed
 
-CHECKPOINT_MAY_DIFFER = frozenset(HOST_ONLY_FIELDS) | {"threads", "devices"}
+CHECKPOINT_MAY_DIFFER = frozenset(fields_with_role(TrainConfig, "host_only")) | frozenset(
+    fields_with_role(TrainConfig, "resume_may_change")
+)
 """Config fields in which a checkpoint's stored config may differ from the run that resumes it:
-what only the host loop reads (schedule, logs, files), and where the same computation is placed
-(``devices``: the checkpoint holds the real states, whatever the mesh; ``threads``: bit-identical
-results). Any other difference means the checkpoint holds another computation's numbers."""
+what only the host loop reads (schedule, logs, files), and what a ``--resume`` may change, which
+changes how a run is logged, kept or placed (``devices``: the checkpoint holds the real states,
+whatever the mesh; ``threads``: bit-identical results). Any other difference means the
+checkpoint holds another computation's numbers."""
 
 
 def _last_logged_success(run_dir: str) -> list[float] | None:
