@@ -173,8 +173,9 @@ def _resume(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _fresh(config: TrainConfig, args: argparse.Namespace, banner: str = "") -> dict[str, Any]:
-    """A fresh run (``train`` without ``--resume``, ``demo``) in ``config.out_dir``, created and
-    locked before it is checked for an earlier run (``--overwrite`` deletes only under the lock)."""
+    """A fresh run (``train`` without ``--resume``, ``demo``) in ``config.out_dir``: a live writer
+    or an earlier run there is refused before anything is created, and the directory is checked
+    again once locked (``--overwrite`` deletes only under the lock)."""
     run_dir = config.out_dir
     check_output_dir(run_dir, "--out")
     pid = runlock.holder(run_dir)

@@ -162,9 +162,14 @@ def test_grid_workers_die_with_a_killed_grid(tmp_path):
         grid.send_signal(signal.SIGKILL)
         grid.wait(timeout=30)
         t0 = time.monotonic()
-        _until(lambda: not any(_alive(pid) for pid in workers), 10, "the workers ended with their grid")
-        print(f"[figures] workers gone {time.monotonic() - t0:.2f} s after the grid's SIGKILL")
-        assert [runlock.holder(c) for c in cells] == [None, None]
+        # A thread group's leader turns zombie before its other threads have exited and closed
+        # its files: the workers are gone once their locks are free too.
+        _until(
+            lambda: not any(map(_alive, workers)) and [runlock.holder(c) for c in cells] == [None, None],
+            10,
+            "the workers ended with their grid and their locks are free",
+        )
+        print(f"[figures] workers gone and locks free {time.monotonic() - t0:.2f} s after the grid's SIGKILL")
     finally:
         for pid in workers:
             if _alive(pid):

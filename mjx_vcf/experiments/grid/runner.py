@@ -113,7 +113,7 @@ def run_pack(
         with runlock.holding(run_dirs, "cell"):
             return _run_locked(cells, run_dirs, quiet, deadline)
     except runlock.RunBusy as e:
-        outcome = f"{BUSY} process {e.pid} ({e.run_dir})"
+        outcome = f"{BUSY} {f'process {e.pid}' if e.pid else 'another process'} ({e.run_dir})"
         print(f"[grid] {', '.join(c.id for c in cells)}: {outcome}", flush=True)
         return [{"outcome": outcome, "action": "skipped", "wall_s": 0.0} for _ in cells]
 
