@@ -38,6 +38,7 @@ import jax
 
 import envs
 from benchmarks.common import block, write_result
+from envs import backends
 from mjx_vcf.channels import verifier
 from mjx_vcf.config.train import TrainConfig
 from mjx_vcf.program import distributed
@@ -141,7 +142,7 @@ def main() -> None:
     ap.add_argument("--devices", help="device counts, e.g. 1,2,4,8 (default: powers of 2 up to all)")
     ap.add_argument("--env", default="FetchPush")
     ap.add_argument("--method", default="her")
-    ap.add_argument("--backend", default="auto", help="auto (mjx on GPU) | mjx | warp | mujoco")
+    ap.add_argument("--backend", default="auto", help=backends.help_text())
     ap.add_argument("--num-envs", type=int, default=16, help="parallel envs per seed")
     ap.add_argument("--seeds-per-device", type=int, default=3, help="weak scaling (default)")
     ap.add_argument("--seeds", type=int, help="strong scaling: this many seeds at every device count")

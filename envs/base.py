@@ -16,17 +16,9 @@ import mujoco
 import numpy as np
 from flax import struct
 
+from envs import backends
 from envs.model import CollisionModel, load_model, load_snapshot, model_index
-from envs.physics import (
-    BACKENDS,
-    MjxPhysics,
-    MujocoPhysics,
-    Physics,
-    Sensors,
-    WarpPhysics,
-    host_sensors,
-    resolve_threads,
-)
+from envs.physics import Physics, Sensors, host_sensors, resolve_threads
 from envs.tasks import TASKS, TaskSpec
 
 _EPS4 = np.finfo(np.float64).eps * 4.0
@@ -76,11 +68,11 @@ class EnvConfig:
     task: str = "FetchPush"
     """Registry name: FetchReach, FetchPush, FetchPickAndPlace or FetchSlide."""
     backend: str = "auto"
-    """'mjx' (MJX's JAX implementation, on device), 'warp' (MJX's MuJoCo Warp implementation, on
-    device; needs warp-lang), 'mujoco' (C MuJoCo host callback) or 'auto' (mjx on GPU/TPU, else
-    mujoco)."""
+    """A name of :data:`envs.backends.BACKENDS` -- 'mjx' (MJX's JAX implementation, on device),
+    'warp' (MJX's MuJoCo Warp implementation, on device; needs warp-lang), 'mujoco' (C MuJoCo host
+    callback) -- or 'auto' (mjx on GPU/TPU, else mujoco)."""
     collision: CollisionModel = "trimmed"
-    """'trimmed' (both backends) or 'original' (gymnasium's XML, mujoco backend only)."""
+    """'trimmed' (every backend) or 'original' (gymnasium's XML, mujoco backend only)."""
     solver_iterations: int | None = None
     """Override of opt.iterations (Fetch XML: Newton, 100). None keeps the XML's value."""
     ls_iterations: int | None = None
@@ -104,11 +96,8 @@ class EnvConfig:
 
 
 def resolve_backend(backend: str) -> str:
-    if backend == "auto":
-        return "mjx" if jax.default_backend() in ("gpu", "cuda", "rocm", "tpu") else "mujoco"
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown physics backend {backend!r}; valid: auto, {', '.join(BACKENDS)}")
-    return backend
+    """The backend name ``backend`` selects here ('auto' resolved on this JAX platform)."""
+    return backends.resolve(backend, jax.default_backend()).name
 
 
 class FetchEnv:
@@ -125,8 +114,9 @@ class FetchEnv:
     def __init__(self, config: EnvConfig = EnvConfig()):
         if config.task not in TASKS:
             raise ValueError(f"unknown Fetch task {config.task!r}; valid: {', '.join(TASKS)}")
-        backend = resolve_backend(config.backend)
-        if backend in ("mjx", "warp") and config.collision == "original":
+        spec = backends.resolve(config.backend, jax.default_backend())
+        backend = spec.name
+        if not spec.original_collision and config.collision == "original":
             raise ValueError(
                 "the original Fetch collision meshes do not run in MJX; use collision='trimmed' "
                 "or backend='mujoco'"
@@ -135,9 +125,9 @@ class FetchEnv:
             raise ValueError(f"max_worlds must be >= 1, got {config.max_worlds}")
         resolve_threads(config.threads)  # a bad value fails here on every backend, not only mujoco's
         # MuJoCo Warp implements no margin for its box-box / multi-CCD collisions (envs.model).
-        zero_margins = backend == "warp" if config.zero_margins is None else config.zero_margins
-        if backend == "warp" and not zero_margins:
-            raise ValueError("the warp backend needs zero geom margins; leave zero_margins unset")
+        zero_margins = spec.zero_margins if config.zero_margins is None else config.zero_margins
+        if spec.zero_margins and not zero_margins:
+            raise ValueError(f"the {backend} backend needs zero geom margins; leave zero_margins unset")
         self.config = dataclasses.replace(config, backend=backend)
         self.task: TaskSpec = TASKS[config.task]
         model = load_model(config.task, config.collision, zero_margins)
@@ -156,14 +146,10 @@ class FetchEnv:
         self.model: mujoco.MjModel = model
         self.index = model_index(model, self.task)
         self.setup = load_snapshot(config.task, config.collision, zero_margins)
-        if backend == "warp":
-            self.physics: Physics = WarpPhysics(
-                model, self.task, self.index, self.setup, config.max_worlds, config.warp_graph_mode
-            )
-        elif backend == "mjx":
-            self.physics = MjxPhysics(model, self.task, self.index, self.setup)
-        else:
-            self.physics = MujocoPhysics(model, self.task, self.index, self.setup, config.threads)
+        physics_class = spec.physics_class()
+        self.physics: Physics = physics_class(
+            model, self.task, self.index, self.setup, **spec.physics_options(config)
+        )
         self.dt = float(model.opt.timestep * self.task.n_substeps)
         self._initial_gripper_xpos = jnp.asarray(self.setup.initial_gripper_xpos, jnp.float32)
         self._height_offset = jnp.float32(self.setup.height_offset)

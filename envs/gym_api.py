@@ -37,6 +37,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from gymnasium_robotics.core import GoalEnv
 
+from envs.backends import BACKENDS
 from envs.base import EnvConfig, FetchEnv, State, resolve_backend
 from envs.render import Renderer, take
 
@@ -322,7 +323,7 @@ class FetchVectorEnv(_FetchGymBase, VectorEnv):
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        if resolve_backend(backend) == "warp":  # Warp's shared contact buffer holds the whole batch
+        if BACKENDS[resolve_backend(backend)].batch_buffers:  # a shared contact buffer holds the batch
             config.setdefault("max_worlds", num_envs)
         self._setup(task, render_mode, width, height, camera, obs_dtype, backend, collision, config)
         self.num_envs = num_envs

@@ -39,15 +39,13 @@ import numpy as np
 from flax import struct
 
 from envs.model import ModelIndex, Snapshot
-from envs.tasks import TaskSpec
+from envs.tasks import ACTION_POS_SCALE, TaskSpec
 
-BACKENDS: tuple[str, ...] = ("mjx", "warp", "mujoco")
 # MJX's Warp FFI graph capture modes (warp's JaxCallableGraphMode, lower-cased).
 WARP_GRAPH_MODES: tuple[str, ...] = ("none", "jax", "warp", "warp_staged", "warp_staged_ex")
 
 # The fixed end-effector orientation gymnasium adds to the gripper quaternion every step.
 _ROT_CTRL = (1.0, 0.0, 1.0, 0.0)
-_POS_SCALE = 0.05
 
 
 @struct.dataclass
@@ -73,7 +71,7 @@ def fetch_control(xp: Any, action, gripper_xpos, gripper_xquat, actuator_qpos, b
     position actuators, in actuator order; empty for the other tasks).
     Returns (mocap_pos [3], mocap_quat [4] (unnormalised, as gymnasium leaves it), ctrl [nu]).
     """
-    pos_ctrl = action[:3] * xp.asarray(_POS_SCALE, dtype=action.dtype)
+    pos_ctrl = action[:3] * xp.asarray(ACTION_POS_SCALE, dtype=action.dtype)
     nu = actuator_qpos.shape[0]
     gripper_ctrl = xp.stack([action[3]] * nu) if nu else xp.zeros((0,), action.dtype)
     if block_gripper:

@@ -30,13 +30,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.tasks import TASKS
+from envs.tasks import ACTION_POS_SCALE, TASKS
 
 Obs = dict[str, jax.Array]
 Carry = dict[str, jax.Array]
 
-# gymnasium's _set_action: the mocap moves 0.05 m per unit of action.
-POS_SCALE = 0.05
 # Env step of every Fetch task (20 substeps x 0.002 s); obs velocities are per env step.
 DT = 0.04
 
@@ -93,7 +91,7 @@ def move_toward(grip_pos: jax.Array, target: jax.Array, max_step: float) -> jax.
     delta = target - grip_pos
     norm = jnp.linalg.norm(delta)
     delta = delta * jnp.minimum(1.0, max_step / jnp.maximum(norm, 1e-9))
-    return jnp.clip(delta / POS_SCALE, -1.0, 1.0)
+    return jnp.clip(delta / ACTION_POS_SCALE, -1.0, 1.0)
 
 
 def _unit_xy(v: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -155,7 +153,7 @@ def _travel(view: ObsView, dest_xy: jax.Array, hover: float) -> jax.Array:
 def _reach_act(obs: Obs, carry: Carry) -> tuple[jax.Array, Carry]:
     """Straight to the goal (one step moves at most 0.05 m, so this is a saturated P-controller)."""
     v = parse_obs(obs)
-    return _action(move_toward(v.grip_pos, v.goal, POS_SCALE), 0.0), carry
+    return _action(move_toward(v.grip_pos, v.goal, ACTION_POS_SCALE), 0.0), carry
 
 
 # --------------------------------------------------------------------------------------------
@@ -201,7 +199,7 @@ def _push_act(obs: Obs, carry: Carry) -> tuple[jax.Array, Carry]:
     lead = jnp.minimum(dist, PUSH_LEAD)
     push = _with_z(v.object_pos[:2] - u * (CONTACT_DIST - lead), push_z)
     target = _select(phase, [approach, descend, push])
-    xyz = move_toward(v.grip_pos, target, POS_SCALE)
+    xyz = move_toward(v.grip_pos, target, ACTION_POS_SCALE)
     xyz = jnp.where((phase == _PUSH) & (dist < PUSH_DONE), jnp.zeros_like(xyz), xyz)
     return _action(xyz, 0.0), _advance(carry, phase)
 
@@ -239,7 +237,7 @@ def _pick_act(obs: Obs, carry: Carry) -> tuple[jax.Array, Carry]:
     above = _travel(v, v.object_pos[:2], PICK_HOVER)
     carry_target = v.goal - rel
     target = _select(phase, [above, v.object_pos, v.object_pos, carry_target])
-    max_step = jnp.where(phase == _CARRY, PICK_MAX_STEP, POS_SCALE)
+    max_step = jnp.where(phase == _CARRY, PICK_MAX_STEP, ACTION_POS_SCALE)
     gripper = jnp.where((phase == _GRASP) | (phase == _CARRY), -1.0, 1.0)
     return _action(move_toward(v.grip_pos, target, max_step), gripper), _advance(carry, phase)
 
@@ -378,14 +376,14 @@ def _slide_step(p: SlideParams, obs: Obs, carry: Carry) -> tuple[jax.Array, Carr
     retry = (phase == _SRELEASED) & ~puck_moving & (carry["timer"] > 3) & (jnp.linalg.norm(offset) > 0.04)
     phase = jnp.where(retry, _SAPPROACH, phase)
 
-    approach = move_toward(v.grip_pos, _travel(v, approach_xy, SLIDE_HOVER), POS_SCALE)
-    descend = move_toward(v.grip_pos, _with_z(approach_xy, strike_z), POS_SCALE)
+    approach = move_toward(v.grip_pos, _travel(v, approach_xy, SLIDE_HOVER), ACTION_POS_SCALE)
+    descend = move_toward(v.grip_pos, _with_z(approach_xy, strike_z), ACTION_POS_SCALE)
     gap = -along - PUCK_RADIUS
     touching = (gap < 0.002) | puck_moving
     creep = jnp.clip(gap * p.creep, p.min_creep, 0.02)
     lead = jnp.where(
         phase == _SPUSH,
-        jnp.where(touching, jnp.minimum(carry["lead"] + p.ramp, POS_SCALE), creep),
+        jnp.where(touching, jnp.minimum(carry["lead"] + p.ramp, ACTION_POS_SCALE), creep),
         0.0,
     )
     # Heading error of the puck (positive: it goes left of w). A corner on the left of the
@@ -397,9 +395,9 @@ def _slide_step(p: SlideParams, obs: Obs, carry: Carry) -> tuple[jax.Array, Carr
         0.0,
     )
     push_xy = w * lead + normal * (want_lateral - lateral) * 0.5
-    push = jnp.clip(_with_z(push_xy, (strike_z - v.grip_pos[2]) * 0.5) / POS_SCALE, -1.0, 1.0)
+    push = jnp.clip(_with_z(push_xy, (strike_z - v.grip_pos[2]) * 0.5) / ACTION_POS_SCALE, -1.0, 1.0)
     # Released: brake and back away along the line (up as well, so the puck is never touched).
-    back = jnp.clip(_with_z(-w * 0.01, 0.01) / POS_SCALE, -1.0, 1.0)
+    back = jnp.clip(_with_z(-w * 0.01, 0.01) / ACTION_POS_SCALE, -1.0, 1.0)
     xyz = _select(phase, [approach, descend, push, back])
     new_carry = {
         **_advance(carry, phase),

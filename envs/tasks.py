@@ -1,8 +1,12 @@
-"""Per-task constants of the four Fetch tasks, copied from gymnasium-robotics 1.4.2 (`Fetch*-v4`).
+"""The task facts of the four Fetch tasks: the JAX-free registry every layer reads them from.
 
-Every number here is the value the corresponding `MujocoFetch*Env.__init__` passes to
-`MujocoFetchEnv`; `mjx_vcf/experiments/parity/suite.py` checks them against the installed package at run
-time, so a drift between this table and gymnasium-robotics is a test failure, not a silent change.
+:data:`TASKS` holds the per-task constants, copied from gymnasium-robotics 1.4.2 (`Fetch*-v4`):
+every number is the value the corresponding `MujocoFetch*Env.__init__` passes to
+`MujocoFetchEnv`; `mjx_vcf/experiments/parity/suite.py` checks them against the installed package
+at run time, so a drift between this table and gymnasium-robotics is a test failure, not a silent
+change. Beside it, the facts shared by every task: the action's mocap scale
+(:data:`ACTION_POS_SCALE`) and the workspace box (:data:`WORKSPACE_LOW`, :data:`WORKSPACE_HIGH`)
+that corrective goals are clipped to and VLM positions are checked against.
 """
 
 from __future__ import annotations
@@ -10,6 +14,15 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+
+ACTION_POS_SCALE = 0.05
+"""Metres the mocap target moves per unit of action per env step (gymnasium's ``_set_action``)."""
+
+WORKSPACE_LOW = (0.9, 0.2, 0.35)
+"""Lower corner (m, world frame) of the box every corrective position must lie in: generously
+around the Fetch tables (Slide's long table included) and above the table top."""
+WORKSPACE_HIGH = (2.3, 1.3, 1.2)
+"""Upper corner of the corrective-position box (PickAndPlace goals reach ~0.87 m)."""
 
 
 @dataclasses.dataclass(frozen=True)

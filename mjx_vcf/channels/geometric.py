@@ -49,12 +49,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from mjx_vcf.vlm.core.schemas import WORKSPACE_HIGH, WORKSPACE_LOW
-
-POS_SCALE = 0.05
-"""Metres of mocap displacement per unit action per step (gymnasium Fetch)."""
-
-TASKS = ("FetchReach", "FetchPush", "FetchPickAndPlace", "FetchSlide")
+from envs.tasks import ACTION_POS_SCALE, TASKS, WORKSPACE_HIGH, WORKSPACE_LOW
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,8 +165,8 @@ def follow_waypoints(
         pos, k, wait = carry
         target = waypoints[k]
         v = speed[k]
-        a = jnp.clip((target - pos) / (gain * POS_SCALE), -v, v)
-        pos = pos + gain * POS_SCALE * a
+        a = jnp.clip((target - pos) / (gain * ACTION_POS_SCALE), -v, v)
+        pos = pos + gain * ACTION_POS_SCALE * a
         at = _norm(target - pos) < tol
         wait = jnp.where(at, wait - 1, wait)
         advance = at & (wait < 0) & (k < n - 1)

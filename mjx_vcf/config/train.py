@@ -25,6 +25,7 @@ import math
 from collections.abc import Callable
 from typing import Any
 
+from envs import backends
 from envs.tasks import TASKS
 from mjx_vcf.config.counterfactual import LOCALIZERS, CFConfig
 from mjx_vcf.config.fields import field
@@ -61,6 +62,21 @@ def numeric_problems(obj: Any, prefix: str = "") -> list[str]:
             elif isinstance(v, int) and not -INT32_MAX <= v <= INT32_MAX:
                 out.append(f"{name} {v:,} is out of range (at most {INT32_MAX:,}: a 32-bit device integer)")
     return out
+
+
+def _backend_problems(backend: str, collision: str) -> list[str]:
+    """The physics backend and collision model checked against the backend table
+    (:data:`envs.backends.BACKENDS`); 'auto' is resolved only when the env is built."""
+    problems = []
+    if backend not in backends.choices():
+        problems.append(f"backend {backend!r} unknown; valid: {', '.join(backends.choices())}")
+    if collision not in ("trimmed", "original"):
+        problems.append(f"collision {collision!r} unknown; valid: trimmed, original")
+    if collision == "original" and backend in backends.BACKENDS:
+        allowed = backends.with_original_collision()
+        if backend not in allowed:
+            problems.append(f"collision 'original' runs only on the {' or '.join(allowed)} backend")
+    return problems
 
 
 def nested_problems(obj: Any) -> list[str]:
@@ -129,7 +145,7 @@ class TrainConfig:
     """Physics: 'mjx' (MJX-JAX, device), 'warp' (MJX's MuJoCo Warp, device; needs warp-lang),
     'mujoco' (C MuJoCo callback) or 'auto' (mjx on GPU, else mujoco)."""
     collision: str = "trimmed"
-    """Collision model: 'trimmed' (both backends) or 'original' (mujoco backend only)."""
+    """Collision model: 'trimmed' (every backend) or 'original' (mujoco backend only)."""
     solver_iterations: int | None = None
     """Override of the Fetch XML's Newton iterations (100); see BENCHMARKS.md for the cost in parity."""
     ls_iterations: int | None = None
@@ -214,12 +230,7 @@ class TrainConfig:
             problems.append(f"env {self.env!r} unknown; valid: {', '.join(TASKS)}")
         if self.method not in METHODS:
             problems.append(f"method {self.method!r} unknown; valid: {', '.join(METHODS)}")
-        if self.backend not in ("auto", "mjx", "warp", "mujoco"):
-            problems.append(f"backend {self.backend!r} unknown; valid: auto, mjx, warp, mujoco")
-        if self.collision not in ("trimmed", "original"):
-            problems.append(f"collision {self.collision!r} unknown; valid: trimmed, original")
-        if self.collision == "original" and self.backend in ("mjx", "warp"):
-            problems.append("collision 'original' runs only on the mujoco backend")
+        problems += _backend_problems(self.backend, self.collision)
         for name in (
             "total_steps",
             "num_envs",

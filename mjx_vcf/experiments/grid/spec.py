@@ -15,6 +15,7 @@ from typing import Any
 
 import yaml
 
+from envs import backends
 from envs.tasks import TASKS
 from mjx_vcf.config.train import METHODS
 from mjx_vcf.errors import ConfigError, UserError, raise_problems
@@ -29,7 +30,7 @@ _SPEC_KEYS = {
     "total_steps": "default horizon: env steps per seed for every method (default 500k)",
     "horizons": "per-method horizon overrides: {method: steps} or {method: {env|default: steps}}",
     "num_envs": "parallel envs per seed",
-    "backend": "auto | mjx | warp | mujoco",
+    "backend": backends.help_text(),
     "overrides": "trainer overrides for every cell (dotted keys or nested maps)",
     "method_overrides": "{method: overrides} applied after 'overrides'",
     "vlm": "vlm.* settings applied to the cells that need a VLM (provider, model, base_url, ...)",

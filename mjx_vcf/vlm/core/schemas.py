@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from envs.tasks import TASKS, WORKSPACE_HIGH, WORKSPACE_LOW
 from mjx_vcf.vlm.core.types import (
     ACTION_DIM,
     FailureKind,
@@ -43,14 +44,8 @@ from mjx_vcf.vlm.core.types import (
     Proposal,
 )
 
-WORKSPACE_LOW = (0.9, 0.2, 0.35)
-"""Lower corner (m, world frame) of the box every corrective position must lie in: generously
-around the Fetch tables (Slide's long table included) and above the table top."""
-WORKSPACE_HIGH = (2.3, 1.3, 1.2)
-"""Upper corner of the corrective-position box (PickAndPlace goals reach ~0.87 m)."""
-
-MAX_ACTION_STEPS = 50
-"""The verifier's rollout horizon N (one Fetch episode)."""
+MAX_ACTION_STEPS = max(t.max_episode_steps for t in TASKS.values())
+"""The verifier's rollout horizon N (one Fetch episode, from the task registry)."""
 
 
 # ------------------------------------------------------------------------------------------------
