@@ -52,10 +52,10 @@ def time_rounds(
     times, learning = [], []
     for _ in range(rounds + 2):
         t0 = time.perf_counter()
-        states, progress, metrics = run(states, progress)
+        states, progress, outs = run(states, progress)
         jax.block_until_ready(states)
         times.append(time.perf_counter() - t0)
-        learning.append(float(np.asarray(metrics[0]["learning"]).mean()))
+        learning.append(float(np.asarray(outs[0].metrics["learning"]).mean()))
     if learning[1] != 0.0 or min(learning[2:]) != 1.0:
         raise RuntimeError(f"unexpected warm-up/learning pattern over rounds: {learning}")
     phys, learn = times[1], float(np.mean(times[2:]))

@@ -12,8 +12,11 @@ Channels (``CFConfig.channel``; the config lives in the JAX-free :mod:`mjx_vcf.c
 
 Proposers that run here, inside the jitted training program: ``oracle`` (the task's scripted
 controller run closed-loop from the fork: privileged state) and ``geometric`` (hand-designed
-rules from the fork-step observation). VLM proposers run on host threads and enter through
-:mod:`mjx_vcf.host.vlm_channel`.
+rules from the fork-step observation). VLM proposers run on host threads
+(:mod:`mjx_vcf.host.vlm_channel`); their answers are written on device by
+:mod:`mjx_vcf.channels.vlm_device` through the same rules as here (:func:`verified_output`,
+:func:`relabel_output`, :func:`write`), so an accepted counterfactual enters the buffer one way
+whoever proposed it.
 """
 
 from __future__ import annotations
@@ -28,7 +31,8 @@ from flax import struct
 
 from mjx_vcf.channels import geometric, verifier
 from mjx_vcf.config.counterfactual import CFConfig, VerifierConfig
-from mjx_vcf.learner.replay import buffer
+from mjx_vcf.config.sampler import SamplerConfig
+from mjx_vcf.learner.replay import buffer, sampling
 
 
 @struct.dataclass
@@ -58,16 +62,23 @@ def localise(task: str, episodes: buffer.EpisodeBatch) -> tuple[jax.Array, jax.A
     return t_fail, score
 
 
+def pick_failed(rng: jax.Array, failed: jax.Array, k: int) -> jax.Array:
+    """Indices of up to ``k`` of the ``failed`` [N] episodes in random order, padded with the
+    others (which the caller marks invalid): the one selection rule of every channel, on device
+    or on the host's VLM."""
+    n = failed.shape[0]
+    # Random order among failed episodes first; the rest sort last.
+    key = jnp.where(failed, jax.random.uniform(rng, (n,)), 2.0)
+    return jnp.argsort(key)[: min(k, n)]
+
+
 def select_forks(
     rng: jax.Array, rnd: Round, t_fail: jax.Array, config: CFConfig, active: jax.Array
 ) -> tuple[verifier.Forks, jax.Array]:
     """Up to ``forks_per_round`` failed episodes, chosen at random; returns (forks, episode index)."""
-    n = rnd.success.shape[0]
-    k = min(config.forks_per_round, n)
     failed = (rnd.success < 0.5) & active
-    # Random order among failed episodes first; successes sort last and come out invalid.
-    key = jnp.where(failed, jax.random.uniform(rng, (n,)), 2.0)
-    idx = jnp.argsort(key)[:k]
+    idx = pick_failed(rng, failed, config.forks_per_round)
+    k = idx.shape[0]
     step = (
         jnp.zeros((k,), jnp.int32)
         if config.fork_at == "start"
@@ -132,18 +143,39 @@ def verify_candidates(
 
 @struct.dataclass
 class ChannelOutput:
+    """Counterfactual episodes a channel proposes to write, and which of them pass its gate."""
+
     episodes: buffer.EpisodeBatch  # [K] counterfactual episodes to write
     mask: jax.Array  # [K] which to write
     proposals: jax.Array  # () forks that got proposals
     accepted: jax.Array  # () forks whose proposal passed the gate (verifier or teleport)
 
 
-def channel_output(config: CFConfig, forks: verifier.Forks, result: verifier.VerifyResult) -> ChannelOutput:
+def verified_output(config: CFConfig, forks: verifier.Forks, result: verifier.VerifyResult) -> ChannelOutput:
     """What a verified round writes: 'verified' writes only accepted rollouts; 'action-unverified'
     writes the rollout whatever happened (the best accepted candidate where there is one, else
     candidate 0)."""
     mask = result.any_accepted if config.channel == "verified" else forks.valid
     return ChannelOutput(result.episodes, mask, jnp.sum(forks.valid), jnp.sum(result.any_accepted))
+
+
+def relabel_output(
+    episodes: buffer.EpisodeBatch, goal: jax.Array, valid: jax.Array, teleport_rho: float
+) -> ChannelOutput:
+    """The 'goal' channel's write: each ``valid`` failed episode relabelled with its corrective
+    ``goal`` [K, 3], kept only where the teleport gate passes (a goal within ``teleport_rho`` of
+    the desired goal carries no corrective information)."""
+    passes = verifier.teleport_gate(goal, episodes.desired_goal, teleport_rho) & valid
+    return ChannelOutput(episodes.replace(desired_goal=goal), passes, jnp.sum(valid), jnp.sum(passes))
+
+
+def write(
+    replay: buffer.ReplayState, out: ChannelOutput, sampler: SamplerConfig
+) -> tuple[buffer.ReplayState, jax.Array]:
+    """Write a channel's gated episodes into the replay as counterfactual episodes (the sampler
+    gives them their insertion priority); returns (replay, how many were written)."""
+    replay, slots, _ = buffer.add(replay, out.episodes, out.mask, buffer.SOURCE_COUNTERFACTUAL)
+    return sampling.on_insert(replay, slots, sampler), jnp.sum(out.mask)
 
 
 def channel_candidates(
@@ -165,10 +197,8 @@ def goal_channel(
     ag_t = rnd.episodes.achieved_goal[idx, forks.step]
     cfg = dataclasses.replace(geometric.DEFAULT_CONFIG, reach=config.goal_reach)
     goal = jax.vmap(lambda a, g: geometric.geometric_goal(a, g, cfg))(ag_t, forks.goal)
-    passes = verifier.teleport_gate(goal, forks.goal, config.verifier.teleport_rho) & forks.valid
     failed_eps = jax.tree.map(lambda x: x[idx], rnd.episodes)
-    episodes = failed_eps.replace(desired_goal=goal)
-    return ChannelOutput(episodes, passes, jnp.sum(forks.valid), jnp.sum(passes))
+    return relabel_output(failed_eps, goal, forks.valid, config.verifier.teleport_rho)
 
 
 def on_device_channel(
@@ -181,4 +211,4 @@ def on_device_channel(
         return goal_channel(rng, rnd, t_fail, config, active)
     cands = channel_candidates(env, rng, rnd, t_fail, config, active)
     result = verify_candidates(env, cands, config.verifier, config.proposer == "oracle")
-    return channel_output(config, cands.forks, result)
+    return verified_output(config, cands.forks, result)

@@ -20,6 +20,7 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
+from mjx_vcf.channels.vlm_device import VLMOut
 from mjx_vcf.config.fields import fields_with_role
 from mjx_vcf.config.train import ConfigError, TrainConfig
 from mjx_vcf.host import checkpoint, runlock
@@ -100,7 +101,7 @@ class _Chunk(NamedTuple):
     rounds: int
     metrics: list[dict]  # per run: name -> [rounds, S]
     healths: list[dict]  # per run: the non-finite report (mjx_vcf.program.health)
-    vlm_out: Any  # the host VLM channel's episodes, or None
+    vlm_out: VLMOut | None  # the host VLM channel's episodes ([rounds, S, K, ...]), or None
     dispatched: float  # time.time() when it was dispatched (after any compile)
     seconds: float  # until its metrics were on the host
 
@@ -387,14 +388,12 @@ class Trainer:
             self.startup_s = t0 - process_started()
             for log in logs:
                 log.write("event", int(progress.env_steps), event="training", startup_s=self.startup_s)
-        states, progress, metrics = run(states, progress)
-        metrics = list(metrics)
-        vlm_out = metrics[0].pop("vlm_out", None)
-        healths = [jax.device_get(m.pop("health")) for m in metrics]
+        states, progress, outs = run(states, progress)
+        healths = [jax.device_get(o.health) for o in outs]
         for c, health in zip(self.configs, healths, strict=True):
             check_health(health, c.seeds, self._kept(), f"{c.method}: " if self.pack else "")
-        metrics = [jax.device_get(m) for m in metrics]
-        return states, progress, _Chunk(n, metrics, healths, vlm_out, t0, time.time() - t0)
+        metrics = [jax.device_get(o.metrics) for o in outs]
+        return states, progress, _Chunk(n, metrics, healths, outs[0].vlm_out, t0, time.time() - t0)
 
     def _boundary(
         self, states: tuple, progress: Progress, chunk: _Chunk, attempt: _Attempt

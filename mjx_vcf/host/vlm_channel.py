@@ -1,27 +1,20 @@
-"""The host-side VLM channel: failed episodes out of the jitted training program, VLM answers back
-in, without training ever waiting for a VLM.
+"""The host half of the VLM channel: failed episodes out of the jitted training program, VLM answers
+back in, without training ever waiting for a VLM.
 
-Per chunk of rounds the training program emits a few failed episodes per seed (observations,
-actions and a physics snapshot at every step). :class:`HostVLMChannel` turns the ones the call
-gate admits into :class:`~mjx_vcf.vlm.core.types.EpisodeRecord` s (keyframes are rendered from lazily
-forked States) and submits them to a :class:`~mjx_vcf.vlm.runtime.worker.VLMWorkerPool`. Finished jobs are
-polled between chunks and applied on device by one jitted function (the device-side queue):
-
-* the localised failure step becomes the episode's Semantic-PER window (dropped, and counted, if
-  the slot has been overwritten meanwhile);
-* ACTION proposals are padded, perturbed into best-of-P candidates and verified from the fork at
-  the proposal's start step, which the host kept; only accepted rollouts are written
-  ('verified'), or every rollout ('action-unverified');
-* corrective positions (VLM-CF, 'goal') pass the teleport gate, then relabel a copy of the failed
-  episode.
-
-Nothing the verifier did not accept reaches the buffer on the verified channel, whatever the
-provider answered; unusable answers fall back to plain HER and are counted.
+Per chunk of rounds the training program emits a few failed episodes per seed
+(:class:`~mjx_vcf.channels.vlm_device.VLMOut`: observations, actions and a physics snapshot at
+every step). :class:`HostVLMChannel` turns the ones the call gate admits into
+:class:`~mjx_vcf.vlm.core.types.EpisodeRecord` s (keyframes are rendered from lazily forked
+States) and submits them to a :class:`~mjx_vcf.vlm.runtime.worker.VLMWorkerPool`, under the
+provider's cost guard. Finished jobs are polled between chunks, padded into
+:class:`~mjx_vcf.channels.vlm_device.VLMInputs` (ACTION proposals padded to the verifier's
+horizon, forked at the proposal's start step, which the host kept) and written on device by one
+jitted function, :func:`mjx_vcf.channels.vlm_device.apply_answers` (its docstring says what
+reaches the buffer). Unusable answers fall back to plain HER and are counted.
 """
 
 from __future__ import annotations
 
-import functools
 import os
 from collections import OrderedDict
 from collections.abc import Iterator, Mapping
@@ -30,10 +23,11 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from mjx_vcf.channels import verifier
-from mjx_vcf.learner.replay import buffer, sampling
+from mjx_vcf.channels.vlm_device import VLMInputs, VLMOut
+from mjx_vcf.learner.replay import buffer
+from mjx_vcf.program.group import Group, SeedState
 from mjx_vcf.vlm.core.metrics import VLMMetrics
 from mjx_vcf.vlm.core.types import EpisodeRecord, raise_if_fatal
 from mjx_vcf.vlm.providers.anthropic_backend import AnthropicConfig
@@ -41,103 +35,6 @@ from mjx_vcf.vlm.providers.factory import make_provider, preflight
 from mjx_vcf.vlm.providers.pricing import CostGuard
 from mjx_vcf.vlm.runtime.gate import CallGate, GateConfig
 from mjx_vcf.vlm.runtime.worker import PipelineConfig, VLMWorkerPool
-
-
-@struct.dataclass
-class VLMOut:
-    """What one round hands the host, per seed (leading axis K failed-episode candidates)."""
-
-    obs: jax.Array  # [K, T+1, obs]
-    achieved_goal: jax.Array  # [K, T+1, 3]
-    desired_goal: jax.Array  # [K, 3]
-    action: jax.Array  # [K, T, 4]
-    snapshots: Any  # [K, T+1, ...]
-    slots: jax.Array  # [K]
-    episode_ids: jax.Array  # [K]
-    valid: jax.Array  # [K] failed episodes (others are padding)
-    index: jax.Array  # [K] each candidate's env index in the round
-    success: jax.Array  # [N] every episode's final success (for the call gate's rolling rate)
-
-
-def select_for_host(
-    rng: jax.Array,
-    episodes: buffer.EpisodeBatch,
-    snapshots: Any,
-    success: jax.Array,
-    slots: jax.Array,
-    ids: jax.Array,
-    k: int,
-) -> VLMOut:
-    """Up to ``k`` failed episodes of a round, in random order (device side)."""
-    n = success.shape[0]
-    k = min(k, n)
-    failed = success < 0.5
-    idx = jnp.argsort(jnp.where(failed, jax.random.uniform(rng, (n,)), 2.0))[:k]
-    return VLMOut(
-        obs=episodes.obs[idx],
-        achieved_goal=episodes.achieved_goal[idx],
-        desired_goal=episodes.desired_goal[idx],
-        action=episodes.action[idx],
-        snapshots=jax.tree.map(lambda x: x[idx], snapshots),
-        slots=slots[idx],
-        episode_ids=ids[idx],
-        valid=failed[idx],
-        index=idx.astype(jnp.int32),
-        success=success,
-    )
-
-
-@struct.dataclass
-class VLMInputs:
-    """One seed's batch of finished answers (leading axis Q, padded; ``*_valid`` mark real rows)."""
-
-    loc_slots: jax.Array  # [Q]
-    loc_ids: jax.Array  # [Q]
-    loc_t_fail: jax.Array  # [Q]
-    loc_score: jax.Array  # [Q]
-    loc_valid: jax.Array  # [Q]
-    forks: verifier.Forks  # [Q]
-    proposals: jax.Array  # [Q, H, 4] padded action proposals
-    goal_episodes: buffer.EpisodeBatch  # [Q] failed episodes to relabel (goal channel)
-    corrective_goal: jax.Array  # [Q, 3]
-    goal_valid: jax.Array  # [Q]
-
-
-def apply_inputs(program: Any, s: Any, inputs: VLMInputs, key: jax.Array) -> tuple[Any, dict]:
-    """Device side: write one seed's answers into its replay state."""
-    c = program.config
-    replay = s.replay
-    replay, applied, stale = buffer.set_localisation(
-        replay, inputs.loc_slots, inputs.loc_ids, inputs.loc_t_fail, inputs.loc_score, inputs.loc_valid
-    )
-    replay = sampling.on_localisation(replay, inputs.loc_slots, applied, c.sampler)
-    metrics = {"vlm_localised": jnp.sum(applied), "vlm_stale": jnp.sum(stale)}
-    channel = c.cf.channel
-    if c.cf.proposer == "vlm" and channel in ("verified", "action-unverified"):
-        candidates = verifier.perturb(inputs.proposals, c.cf.candidates, key, c.cf.perturbation)
-        result = verifier.verify(program.env, inputs.forks, candidates, c.cf.verifier)
-        mask = result.any_accepted if channel == "verified" else inputs.forks.valid
-        replay, cf_slots, _ = buffer.add(replay, result.episodes, mask, buffer.SOURCE_COUNTERFACTUAL)
-        replay = sampling.on_insert(replay, cf_slots, c.sampler)
-        metrics.update(
-            vlm_verified=jnp.sum(inputs.forks.valid),
-            vlm_accepted=jnp.sum(result.any_accepted),
-            vlm_written=jnp.sum(mask),
-        )
-    elif c.cf.proposer == "vlm" and channel == "goal":
-        passes = verifier.teleport_gate(
-            inputs.corrective_goal, inputs.goal_episodes.desired_goal, c.cf.verifier.teleport_rho
-        )
-        passes = passes & inputs.goal_valid
-        relabelled = inputs.goal_episodes.replace(desired_goal=inputs.corrective_goal)
-        replay, cf_slots, _ = buffer.add(replay, relabelled, passes, buffer.SOURCE_COUNTERFACTUAL)
-        replay = sampling.on_insert(replay, cf_slots, c.sampler)
-        metrics.update(
-            vlm_goal_proposals=jnp.sum(inputs.goal_valid),
-            vlm_teleport_rejected=jnp.sum(inputs.goal_valid & ~passes),
-            vlm_written=jnp.sum(passes),
-        )
-    return s.replace(replay=replay), {k: v.astype(jnp.float32) for k, v in metrics.items()}
 
 
 class _LazyStates(Mapping):
@@ -178,11 +75,12 @@ def _cassette_path(path: str | None) -> str | None:
 class HostVLMChannel:
     """Gate -> worker pool -> device queue, between training chunks."""
 
-    def __init__(self, program: Any, metrics_sink: Any = None):
-        c = program.config
+    def __init__(self, group: Group):
+        """``group``: the run's part of the training program (a host-VLM run is never packed)."""
+        c = group.config
         v = c.vlm
-        self.program = program
-        self.env = program.env
+        self.config = c
+        self.env = group.env
         self.metrics = VLMMetrics()
         self.guard = CostGuard(per_call_cap_usd=v.per_call_cap_usd, run_budget_usd=v.budget_usd)
         self.gate = CallGate(GateConfig(success_threshold=v.min_success), self.guard)
@@ -214,7 +112,7 @@ class HostVLMChannel:
         self.horizon = c.cf.verifier.horizon
         self._episodes: OrderedDict[int, tuple[int, dict[str, np.ndarray]]] = OrderedDict()
         self._fork = jax.jit(self.env.fork)
-        self._apply = jax.jit(jax.vmap(functools.partial(apply_inputs, program)))
+        self._apply = jax.jit(group.apply_answers)
         self.counts = {
             "submitted": 0,
             "pool_full": 0,
@@ -274,13 +172,13 @@ class HostVLMChannel:
             self.counts["forgotten"] += 1
 
     # -- back into the replay buffers -------------------------------------------------------------
-    def apply(self, states: Any, key: jax.Array) -> tuple[Any, dict[str, float]]:
+    def apply(self, states: SeedState, key: jax.Array) -> tuple[SeedState, dict[str, float]]:
         """Poll finished jobs and write them on device; never blocks on a VLM. Raises
         :class:`~mjx_vcf.vlm.core.types.VLMSetupError` on a rejected key or unknown model."""
         results = self.pool.poll()
         if not results:
             return states, {}
-        n_seeds = len(self.program.config.seeds)
+        n_seeds = len(self.config.seeds)
         per_seed: list[list[tuple[Any, dict]]] = [[] for _ in range(n_seeds)]
         for res in results:
             raise_if_fatal(res.localisation, res.proposal, res.judgement)
@@ -379,7 +277,7 @@ class HostVLMChannel:
                     jnp.asarray(prop.actions, jnp.float32)[None],
                     None,
                     h,
-                    self.program.config.cf.verifier.pad_rule,
+                    self.config.cf.verifier.pad_rule,
                 )
                 z["proposals"][j] = np.asarray(padded[0])
                 z["fork_obs"][j], z["fork_goal"][j] = ep["obs"][start], ep["desired_goal"]

@@ -10,19 +10,21 @@ one or several groups (a pack) and calls these; everything here is vmapped over 
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mjx_vcf.channels import counterfactual
+from mjx_vcf.channels import counterfactual, verifier, vlm_device
 from mjx_vcf.config.train import TrainConfig
-from mjx_vcf.host.vlm_channel import select_for_host
 from mjx_vcf.learner import normalizer, sac
 from mjx_vcf.learner.replay import buffer, her, sampling
 from mjx_vcf.program import distributed, faults
 from mjx_vcf.program.health import first_nonfinite
+
+if TYPE_CHECKING:
+    from envs.base import FetchEnv, State
 
 DRAW_CHUNK = 128
 """Updates whose batches are drawn together when the sampler keeps no priorities (``Group.updates``):
@@ -51,6 +53,46 @@ class SeedState:
     rng: jax.Array  # raw uint32[2] key (checkpoint-friendly)
 
 
+class StepRecord(NamedTuple):
+    """What a vector step keeps of a group's envs for the end of the round: ``[S, N, ...]``, and
+    ``[T, S, N, ...]`` once the round's steps are scanned."""
+
+    obs: jax.Array
+    achieved_goal: jax.Array
+    action: jax.Array
+    snapshot: Any  # physics snapshots; None unless the group forks from its episodes
+
+
+class StoredRound(NamedTuple):
+    """One seed's end of round up to the verifier (:meth:`Group._store_round`)."""
+
+    state: SeedState
+    metrics: dict[str, jax.Array]
+    vlm_out: vlm_device.VLMOut | None  # failed episodes for the host VLM channel, if it runs
+    pending: counterfactual.Candidates | None  # verifier candidates, if the channel verifies
+
+
+class RoundEnd(NamedTuple):
+    """A group's round up to the verifier (:meth:`Group.end_round`): the Program rolls every
+    group's ``pending`` candidates out together, then :meth:`Group.finish_round` writes them."""
+
+    states: SeedState
+    metrics: dict[str, jax.Array]  # name -> [S]
+    health: dict[str, jax.Array]  # name -> [S], the non-finite report (mjx_vcf.program.health)
+    vlm_out: vlm_device.VLMOut | None
+    pending: counterfactual.Candidates | None
+
+
+class RoundOut(NamedTuple):
+    """What a round yields per group, stacked to ``[rounds, S, ...]`` over a chunk: the metrics the
+    host averages and logs, the non-finite report it checks (never averaged), and the failed
+    episodes for the host VLM channel (None when the run has none)."""
+
+    metrics: dict[str, jax.Array]
+    health: dict[str, jax.Array]
+    vlm_out: vlm_device.VLMOut | None
+
+
 class Group:
     """One run's part of a :class:`~mjx_vcf.program.program.Program`: its config, seeds, networks and
     per-seed learning code (acting, SAC/replay updates, the end-of-round insert/localise/
@@ -61,7 +103,7 @@ class Group:
     and of its compile time) is traced and compiled once, and each group's learners see exactly
     the transitions their own policy produced."""
 
-    def __init__(self, config: TrainConfig, env: Any, layout: distributed.SeedLayout):
+    def __init__(self, config: TrainConfig, env: FetchEnv, layout: distributed.SeedLayout):
         self.config = config
         self.env = env
         self.layout = layout
@@ -75,7 +117,8 @@ class Group:
         self.updates_per_step = int(round(config.num_envs * config.utd))
         # Test-only corrupted values (MJX_VCF_FAULT, mjx_vcf.program.faults); empty: nothing is traced.
         self.faults = faults.FaultPlan.from_env(stride=config.num_envs)
-        # VLM work happens on host threads between chunks (mjx_vcf.host.vlm_channel).
+        # VLM calls happen on host threads between chunks; the program only picks the episodes
+        # and writes the answers (mjx_vcf.channels.vlm_device).
         self.host_vlm = config.needs_vlm
         # Per-step physics snapshots are kept only when something forks from them.
         self.needs_snapshots = config.cf.enabled or self.host_vlm
@@ -234,74 +277,85 @@ class Group:
     def end_round(
         self,
         states: SeedState,
-        records: tuple,
+        records: StepRecord,
         metrics: dict,
         learned: jax.Array,
         bad: dict,
-        final_env: Any,
+        final_env: State,
         start_env_steps: jax.Array,
-    ) -> tuple[SeedState, dict, Any]:
+    ) -> RoundEnd:
         """Turn the round's per-step records (``[T, S, N, ...]``) into stored episodes, run every
-        seed's end of round up to the verifier and reduce the round's metrics to ``[S]``; returns
-        (states, metrics, verifier candidates or None) for :meth:`finish_round`."""
+        seed's end of round up to the verifier and reduce the round's metrics to ``[S]``, for
+        :meth:`finish_round`."""
         health = first_nonfinite(bad, final_env.obs, start_env_steps, self.num_envs)
         health["td_rejected"] = jnp.sum(metrics.pop("td_rejected"), axis=0)
         overflowed = getattr(self.env.physics, "overflowed", None)  # warp: a shared buffer ran out
         if overflowed is not None:
             health["physics_overflow"] = jnp.sum(jax.vmap(jax.vmap(overflowed))(final_env.physics), axis=-1)
-        obs_t, ag_t, act_t, snap_t = records  # [T, S, N, ...]
 
         def episode_major(x):  # [T, S, N, ...] -> [S, N, T, ...]
             return jnp.moveaxis(x, 0, 2)
 
-        obs = jnp.concatenate([episode_major(obs_t), final_env.obs["observation"][:, :, None]], axis=2)
-        ag = jnp.concatenate([episode_major(ag_t), final_env.obs["achieved_goal"][:, :, None]], axis=2)
+        obs = jnp.concatenate([episode_major(records.obs), final_env.obs["observation"][:, :, None]], axis=2)
+        ag = jnp.concatenate(
+            [episode_major(records.achieved_goal), final_env.obs["achieved_goal"][:, :, None]], axis=2
+        )
         batch = buffer.EpisodeBatch(
             obs=obs,
             achieved_goal=ag,
             desired_goal=final_env.obs["desired_goal"],
-            action=episode_major(act_t),
+            action=episode_major(records.action),
         )
         if self.needs_snapshots:
             final_snap = jax.vmap(jax.vmap(self.env.snapshot))(final_env)
             snapshots = jax.tree.map(
                 lambda steps, last: jnp.concatenate([episode_major(steps), last[:, :, None]], axis=2),
-                snap_t,
+                records.snapshot,
                 final_snap,
             )
         else:
             snapshots = None
         success = final_env.info["is_success"]  # [S, N]
         finish_keys = jax.vmap(lambda s: jax.random.fold_in(s.rng, 1))(states)
-        states, post, pending = jax.vmap(self._store_round)(states, batch, snapshots, success, finish_keys)
+        stored = jax.vmap(self._store_round)(states, batch, snapshots, success, finish_keys)
         n_learn = jnp.maximum(jnp.sum(learned), 1)
         round_metrics = jax.tree.map(lambda m: jnp.sum(m, axis=0) / n_learn, metrics)  # [S]
         round_metrics["train_success"] = jnp.mean(final_env.info["is_success"], axis=1)
         round_metrics["learning"] = jnp.broadcast_to(jnp.any(learned), (self.n_seeds,)).astype(jnp.float32)
-        round_metrics.update(post)
-        round_metrics["health"] = health  # popped by the host loop: checked, never averaged
-        return states, round_metrics, pending
+        round_metrics.update(stored.metrics)
+        return RoundEnd(stored.state, round_metrics, health, stored.vlm_out, stored.pending)
 
-    def finish_round(
-        self, states: SeedState, round_metrics: dict, pending: Any, result: Any
-    ) -> tuple[SeedState, dict]:
-        """Write the verified counterfactuals of a round (``pending``: this group's candidates,
+    def finish_round(self, end: RoundEnd, result: verifier.VerifyResult | None) -> tuple[SeedState, RoundOut]:
+        """Write the verified counterfactuals of a round (``end.pending``: this group's candidates,
         ``result``: their rollouts, verified by the Program together with every other group's;
         both None for a group that does not verify on device)."""
-        if pending is None:
-            return states, round_metrics
-        states, post = jax.vmap(self._write_verified)(states, pending, result)
-        return states, {**round_metrics, **post}
+        states, metrics = end.states, end.metrics
+        if end.pending is not None:
+            states, post = jax.vmap(self._write_verified)(states, end.pending, result)
+            metrics = {**metrics, **post}
+        return states, RoundOut(metrics, end.health, end.vlm_out)
+
+    def apply_answers(
+        self, states: SeedState, inputs: vlm_device.VLMInputs, keys: jax.Array
+    ) -> tuple[SeedState, dict[str, jax.Array]]:
+        """Write the host VLM channel's answers (``inputs``, ``keys``: one row per seed) into every
+        seed's replay (:func:`mjx_vcf.channels.vlm_device.apply_answers`)."""
+        c = self.config
+
+        def one(s: SeedState, x: vlm_device.VLMInputs, key: jax.Array) -> tuple[SeedState, dict]:
+            replay, metrics = vlm_device.apply_answers(c.cf, c.sampler, self.env, s.replay, x, key)
+            return s.replace(replay=replay), metrics
+
+        return jax.vmap(one)(states, inputs, keys)
 
     def _write_channel(
         self, replay: buffer.ReplayState, out: counterfactual.ChannelOutput
-    ) -> tuple[Any, dict]:
-        replay, cf_slots, _ = buffer.add(replay, out.episodes, out.mask, buffer.SOURCE_COUNTERFACTUAL)
-        replay = sampling.on_insert(replay, cf_slots, self.config.sampler)
+    ) -> tuple[buffer.ReplayState, dict]:
+        replay, written = counterfactual.write(replay, out, self.config.sampler)
         metrics = {
             "cf_proposals": out.proposals.astype(jnp.float32),
             "cf_accepted": out.accepted.astype(jnp.float32),
-            "cf_written": jnp.sum(out.mask).astype(jnp.float32),
+            "cf_written": written.astype(jnp.float32),
         }
         return replay, metrics
 
@@ -314,17 +368,20 @@ class Group:
         )
         return {"cf_buffer_share": share}
 
-    def _write_verified(self, s: SeedState, pending: Any, result: Any) -> tuple[SeedState, dict]:
-        out = counterfactual.channel_output(self.config.cf, pending.forks, result)
+    def _write_verified(
+        self, s: SeedState, pending: counterfactual.Candidates, result: verifier.VerifyResult
+    ) -> tuple[SeedState, dict]:
+        out = counterfactual.verified_output(self.config.cf, pending.forks, result)
         replay, metrics = self._write_channel(s.replay, out)
         return s.replace(replay=replay), {**metrics, **self._cf_share(replay)}
 
     def _store_round(
         self, s: SeedState, b: buffer.EpisodeBatch, snapshots: Any, success: jax.Array, key: jax.Array
-    ) -> tuple[SeedState, dict, Any]:
+    ) -> StoredRound:
         """One seed's end of round up to the verifier: store the episodes, localise failures,
-        update the normalisers, run the 'goal' channel; a verifying channel returns its candidates
-        (else None) for the Program's one rollout of every group's candidates."""
+        update the normalisers, run the 'goal' channel, pick the host VLM channel's episodes; a
+        verifying channel returns its candidates (else None) for the Program's one rollout of
+        every group's candidates."""
         c = self.config
         replay, slots, ids = buffer.add(s.replay, b)
         replay = sampling.on_insert(replay, slots, c.sampler)
@@ -350,10 +407,12 @@ class Group:
                 out = counterfactual.goal_channel(key, rnd, t_fail, c.cf, active)
                 replay, written = self._write_channel(replay, out)
                 metrics.update(written)
+        vlm_out = None
         if self.host_vlm:
-            metrics["vlm_out"] = select_for_host(
+            vlm_out = vlm_device.select_for_host(
                 jax.random.fold_in(key, 7), b, snapshots, success, slots, ids, c.vlm.max_per_round
             )
         if pending is None:
             metrics.update(self._cf_share(replay))
-        return s.replace(replay=replay, obs_stats=obs_stats, goal_stats=goal_stats), metrics, pending
+        state = s.replace(replay=replay, obs_stats=obs_stats, goal_stats=goal_stats)
+        return StoredRound(state, metrics, vlm_out, pending)

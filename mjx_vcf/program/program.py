@@ -14,7 +14,10 @@ Device side (one ``jax.jit``), one named function per scan level, innermost firs
 * *chunk* (:meth:`Program._run_rounds`, jitted as ``run_rounds``): scan ``n`` rounds.
 
 All seeds run in lockstep through ``vmap``. A single run is a pack of one: states, keys and
-metrics are always tuples with one entry per group (config), ``(states,)`` for a lone run. The
+outputs are always tuples with one entry per group (config), ``(states,)`` for a lone run; what
+crosses between the Program and its groups is named (:class:`StepCarry`, :class:`StepOut`,
+:class:`~mjx_vcf.program.group.StepRecord`, :class:`~mjx_vcf.program.group.RoundEnd`,
+:class:`~mjx_vcf.program.group.RoundOut`). The
 host loop around it (evaluation, logs, checkpoints) is :class:`mjx_vcf.host.trainer.Trainer`.
 """
 
@@ -26,7 +29,7 @@ import functools
 import json
 import os
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -34,12 +37,16 @@ from flax import struct
 
 import envs
 from mjx_vcf.channels import counterfactual
+from mjx_vcf.channels.verifier import VerifyResult
 from mjx_vcf.config.fields import fields_with_role
 from mjx_vcf.config.train import ConfigError, TrainConfig
 from mjx_vcf.program import distributed, faults
-from mjx_vcf.program.group import Group, SeedState
+from mjx_vcf.program.group import Group, RoundEnd, RoundOut, SeedState, StepRecord
 from mjx_vcf.program.health import nonfinite
 from mjx_vcf.program.packing import check_packable, concat_seeds, max_worlds, split_seeds
+
+if TYPE_CHECKING:
+    from envs.base import State
 
 
 @struct.dataclass
@@ -49,6 +56,33 @@ class Progress:
     env_steps: jax.Array  # () int32, env steps per seed so far
     rounds: jax.Array  # () int32, episode rounds so far
     updates: jax.Array  # () int32, gradient updates per seed so far
+
+
+class StepCarry(NamedTuple):
+    """What the vector steps of a round carry: every group's seed states, the joint env batch,
+    and the shared counters."""
+
+    states: tuple[SeedState, ...]  # per group
+    env: State  # [S, N] over every group's seeds
+    env_steps: jax.Array
+    updates: jax.Array
+
+
+class StepOut(NamedTuple):
+    """What one vector step yields (stacked to ``[T, ...]`` by the round's scan), per group."""
+
+    records: tuple[StepRecord, ...]
+    metrics: tuple[dict[str, jax.Array], ...]  # the step's update metrics [S]
+    learn: jax.Array  # () bool, whether the step updated the learners
+    bad: tuple[dict[str, jax.Array], ...]  # [S] non-finite flags (mjx_vcf.program.health.nonfinite)
+
+
+class RoundKeys(NamedTuple):
+    """One group's per-seed keys of a round, split off each seed's own key."""
+
+    reset: jax.Array  # [S] the round's env resets
+    step: jax.Array  # [S] the exploration actions
+    update: jax.Array  # [S] the SAC updates (only the first seed's is used: per-seed keys inside)
 
 
 def committed(tree: Any) -> Any:
@@ -167,24 +201,24 @@ class Program:
         return tuple(g.eval_keys(eval_index) for g in self.groups)
 
     # -- one vector step ------------------------------------------------------------------------
-    def _vector_step(self, rounds: jax.Array, carry: tuple, inputs: tuple) -> tuple[tuple, tuple]:
+    def _vector_step(self, rounds: jax.Array, carry: StepCarry, inputs: tuple) -> tuple[StepCarry, StepOut]:
         """Every group acts, the joint env batch steps once, and -- after the warm-up, from the
-        second round on (``rounds``: the round's index) -- every group runs its updates. Carry:
-        (states, env states, env steps, updates); out: the step's (records, metrics, learn, bad)."""
-        states, env_states, env_steps, updates = carry
+        second round on (``rounds``: the round's index) -- every group runs its updates.
+        ``inputs``: per group, this step's action keys and update key."""
         keys_t, upd_key = inputs
         groups, n_envs = self.groups, self.num_envs
-        random_phase = env_steps < self.warmup_steps
-        obs = self.faults.inject("obs", env_states.obs, env_steps + n_envs)
+        random_phase = carry.env_steps < self.warmup_steps
+        obs = self.faults.inject("obs", carry.env.obs, carry.env_steps + n_envs)
         obs_g = self._part(obs)
         actions_g = [
-            g.actions(s, o, k, random_phase) for g, s, o, k in zip(groups, states, obs_g, keys_t, strict=True)
+            g.actions(s, o, k, random_phase)
+            for g, s, o, k in zip(groups, carry.states, obs_g, keys_t, strict=True)
         ]
-        next_env = jax.vmap(jax.vmap(self.env.step))(env_states, concat_seeds(actions_g))
-        env_steps = env_steps + n_envs
+        next_env = jax.vmap(jax.vmap(self.env.step))(carry.env, concat_seeds(actions_g))
+        env_steps = carry.env_steps + n_envs
         learn = (~random_phase) & (rounds > 0)
         new_states, metrics = [], []
-        for g, s, k in zip(groups, states, upd_key, strict=True):
+        for g, s, k in zip(groups, carry.states, upd_key, strict=True):
             s, m = jax.lax.cond(
                 learn,
                 lambda st, g=g, k=k: g.updates(st, k, env_steps),
@@ -193,10 +227,10 @@ class Program:
             )
             new_states.append(s)
             metrics.append(m)
-        updates = updates + jnp.where(learn, self.updates_per_step, 0)
-        env_g = self._part(env_states) if any(g.needs_snapshots for g in groups) else (None,) * len(groups)
+        updates = carry.updates + jnp.where(learn, self.updates_per_step, 0)
+        env_g = self._part(carry.env) if any(g.needs_snapshots for g in groups) else (None,) * len(groups)
         records = tuple(
-            (
+            StepRecord(
                 o["observation"],
                 o["achieved_goal"],
                 a,
@@ -205,47 +239,60 @@ class Program:
             for g, o, a, e in zip(groups, obs_g, actions_g, env_g, strict=True)
         )
         bad = tuple(nonfinite(o, m) for o, m in zip(obs_g, metrics, strict=True))
-        return (tuple(new_states), next_env, env_steps, updates), (records, tuple(metrics), learn, bad)
+        return (
+            StepCarry(tuple(new_states), next_env, env_steps, updates),
+            StepOut(records, tuple(metrics), learn, bad),
+        )
 
     # -- one episode round ----------------------------------------------------------------------
-    def _round(self, carry: tuple[tuple, Progress], _: Any) -> tuple[tuple[tuple, Progress], tuple]:
+    def _round(
+        self, carry: tuple[tuple, Progress], _: Any
+    ) -> tuple[tuple[tuple, Progress], tuple[RoundOut, ...]]:
         """Reset every seed's envs, scan the episode's vector steps, end the round of every group."""
         states, progress = carry
         groups, n_envs = self.groups, self.num_envs
 
-        def split(s: SeedState):
+        def split(s: SeedState) -> tuple[SeedState, RoundKeys]:
             k = jax.random.split(s.rng, 4)
-            return s.replace(rng=k[0]), k[1], k[2], k[3]
+            return s.replace(rng=k[0]), RoundKeys(reset=k[1], step=k[2], update=k[3])
 
-        parts = [jax.vmap(split)(s) for s in states]
-        states = tuple(p[0] for p in parts)
-        reset_keys = concat_seeds([jax.vmap(lambda k: jax.random.split(k, n_envs))(p[1]) for p in parts])
+        split_g = [jax.vmap(split)(s) for s in states]
+        states = tuple(s for s, _ in split_g)
+        keys_g = [keys for _, keys in split_g]
+        reset_keys = concat_seeds([jax.vmap(lambda k: jax.random.split(k, n_envs))(k.reset) for k in keys_g])
         env_states = jax.vmap(jax.vmap(self.env.reset))(reset_keys)  # [S, N] (S: every group's seeds)
         step_keys = tuple(
-            jax.vmap(lambda k: jax.random.split(k, self.horizon))(p[2]).swapaxes(0, 1) for p in parts
+            jax.vmap(lambda k: jax.random.split(k, self.horizon))(k.step).swapaxes(0, 1) for k in keys_g
         )
-        upd_keys = tuple(jax.random.split(p[3][0], self.horizon) for p in parts)  # per-seed keys inside
-        (states, final_env, env_steps, updates), (records, metrics, learned, bad) = jax.lax.scan(
+        upd_keys = tuple(jax.random.split(k.update[0], self.horizon) for k in keys_g)  # per-seed keys inside
+        last, steps = jax.lax.scan(
             functools.partial(self._vector_step, progress.rounds),
-            (states, env_states, progress.env_steps, progress.updates),
+            StepCarry(states, env_states, progress.env_steps, progress.updates),
             (step_keys, upd_keys),
         )
-        outs = [
-            g.end_round(s, r, m, learned, b, f, progress.env_steps)
+        ends = [
+            g.end_round(s, r, m, steps.learn, b, f, progress.env_steps)
             for g, s, r, m, b, f in zip(
-                groups, states, records, metrics, bad, self._part(final_env), strict=True
+                groups,
+                last.states,
+                steps.records,
+                steps.metrics,
+                steps.bad,
+                self._part(last.env),
+                strict=True,
             )
         ]
-        verified = self._verify([o[2] for o in outs])
-        outs = [g.finish_round(o[0], o[1], o[2], r) for g, o, r in zip(groups, outs, verified, strict=True)]
-        progress = Progress(env_steps=env_steps, rounds=progress.rounds + 1, updates=updates)
-        return (tuple(o[0] for o in outs), progress), tuple(o[1] for o in outs)
+        verified = self._verify(ends)
+        finished = [g.finish_round(e, r) for g, e, r in zip(groups, ends, verified, strict=True)]
+        progress = Progress(env_steps=last.env_steps, rounds=progress.rounds + 1, updates=last.updates)
+        return (tuple(s for s, _ in finished), progress), tuple(out for _, out in finished)
 
-    def _verify(self, pending: list) -> list:
+    def _verify(self, ends: list[RoundEnd]) -> list[VerifyResult | None]:
         """Every group's verifier candidates rolled out together, one rollout per candidate shape
         and verifier setting: a pack's oracle and geometric channels share one compiled rollout
         instead of tracing the physics once each. Per group: its result, or None."""
-        results: list = [None] * len(pending)
+        pending = [e.pending for e in ends]
+        results: list[VerifyResult | None] = [None] * len(pending)
         buckets: dict[Any, list[int]] = {}
         for i, (g, p) in enumerate(zip(self.groups, pending, strict=True)):
             if p is not None:
@@ -264,13 +311,14 @@ class Program:
         return results
 
     # -- a chunk of rounds ----------------------------------------------------------------------
-    def _run_rounds(self, states: tuple, progress: Progress, n_rounds: int) -> tuple[tuple, Progress, tuple]:
-        """``n_rounds`` rounds; per group its metrics ``[n_rounds, S]`` (real seeds only)."""
-        (states, progress), metrics = jax.lax.scan(
-            self._round, (tuple(states), progress), None, length=n_rounds
-        )
-        metrics = tuple(g.layout.real(m, axis=1) for g, m in zip(self.groups, metrics, strict=True))
-        return states, progress, metrics
+    def _run_rounds(
+        self, states: tuple, progress: Progress, n_rounds: int
+    ) -> tuple[tuple, Progress, tuple[RoundOut, ...]]:
+        """``n_rounds`` rounds; per group what its rounds yielded, ``[n_rounds, S, ...]`` (real
+        seeds only)."""
+        (states, progress), outs = jax.lax.scan(self._round, (tuple(states), progress), None, length=n_rounds)
+        outs = tuple(g.layout.real(o, axis=1) for g, o in zip(self.groups, outs, strict=True))
+        return states, progress, outs
 
     # -- evaluation -----------------------------------------------------------------------------
     def _evaluate(self, states: tuple, keys: tuple, n_episodes: int) -> tuple:
