@@ -22,11 +22,11 @@ from mjx_vcf.experiments.grid import cells as cells_mod
 from mjx_vcf.experiments.grid import layout as layout_mod
 from mjx_vcf.experiments.grid import spec as spec_mod
 from mjx_vcf.experiments.grid import workers as workers_mod
-from mjx_vcf.experiments.probe import table1 as table1_mod
 from mjx_vcf.experiments.report import cell_results as cell_results_mod
 from mjx_vcf.experiments.report import channels as channels_mod
 from mjx_vcf.experiments.report import paper as paper_mod
 from mjx_vcf.experiments.report import stats as stats_mod
+from mjx_vcf.experiments.report import table1 as table1_mod
 from mjx_vcf.host import runlog
 
 # The trainer settings of tests/test_train.py's tiny run: the same compiled programs (shared through

@@ -17,7 +17,6 @@ from collections.abc import Sequence
 from typing import Any
 
 from mjx_vcf.errors import UserError
-from mjx_vcf.experiments.probe.table1 import table1_section
 from mjx_vcf.experiments.report.cell_results import load_results, methods_in_order
 from mjx_vcf.experiments.report.channels import channel_curves, plot_channels
 from mjx_vcf.experiments.report.differences import average_rows, difference_rows, public
@@ -25,6 +24,7 @@ from mjx_vcf.experiments.report.figures import plot_figure1, plot_learning_curve
 from mjx_vcf.experiments.report.paper import compare_difference, compare_reference, load_reference
 from mjx_vcf.experiments.report.results_page import results_md
 from mjx_vcf.experiments.report.stats import CONFIDENCE
+from mjx_vcf.experiments.report.table1 import table1_section
 from mjx_vcf.experiments.report.tables import cell_row, env_averages, write_cells_csv
 from mjx_vcf.host.runlog import write_json_atomic, write_text_atomic
 
