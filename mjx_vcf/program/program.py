@@ -14,11 +14,12 @@ Device side (one ``jax.jit``), one named function per scan level, innermost firs
 * *chunk* (:meth:`Program._run_rounds`, jitted as ``run_rounds``): scan ``n`` rounds.
 
 All seeds run in lockstep through ``vmap``. A single run is a pack of one: states, keys and
-outputs are always tuples with one entry per group (config), ``(states,)`` for a lone run; what
-crosses between the Program and its groups is named (:class:`StepCarry`, :class:`StepOut`,
-:class:`~mjx_vcf.program.group.StepRecord`, :class:`~mjx_vcf.program.group.RoundEnd`,
-:class:`~mjx_vcf.program.group.RoundOut`). The
-host loop around it (evaluation, logs, checkpoints) is :class:`mjx_vcf.host.trainer.Trainer`.
+outputs are always tuples with one entry per group (config), ``(states,)`` for a lone run. What
+crosses between the scan levels and between the Program and its groups is named:
+:class:`StepCarry`, :class:`StepKeys`, :class:`StepOut`, :class:`RoundKeys` here,
+:class:`~mjx_vcf.program.group.StepRecord`, :class:`~mjx_vcf.program.group.RoundEnd` and
+:class:`~mjx_vcf.program.group.RoundOut` (what ``run_rounds`` returns per group) in the group.
+The host loop around it (evaluation, logs, checkpoints) is :class:`mjx_vcf.host.trainer.Trainer`.
 """
 
 from __future__ import annotations
@@ -75,6 +76,13 @@ class StepOut(NamedTuple):
     metrics: tuple[dict[str, jax.Array], ...]  # the step's update metrics [S]
     learn: jax.Array  # () bool, whether the step updated the learners
     bad: tuple[dict[str, jax.Array], ...]  # [S] non-finite flags (mjx_vcf.program.health.nonfinite)
+
+
+class StepKeys(NamedTuple):
+    """One vector step's keys, per group (the round's scan slices them off ``[T, ...]``)."""
+
+    act: tuple[jax.Array, ...]  # [S, 2] each seed's exploration key
+    update: tuple[jax.Array, ...]  # [2] the step's update key (split per seed by Group.updates)
 
 
 class RoundKeys(NamedTuple):
@@ -201,24 +209,22 @@ class Program:
         return tuple(g.eval_keys(eval_index) for g in self.groups)
 
     # -- one vector step ------------------------------------------------------------------------
-    def _vector_step(self, rounds: jax.Array, carry: StepCarry, inputs: tuple) -> tuple[StepCarry, StepOut]:
+    def _vector_step(self, rounds: jax.Array, carry: StepCarry, keys: StepKeys) -> tuple[StepCarry, StepOut]:
         """Every group acts, the joint env batch steps once, and -- after the warm-up, from the
-        second round on (``rounds``: the round's index) -- every group runs its updates.
-        ``inputs``: per group, this step's action keys and update key."""
-        keys_t, upd_key = inputs
+        second round on (``rounds``: the round's index) -- every group runs its updates."""
         groups, n_envs = self.groups, self.num_envs
         random_phase = carry.env_steps < self.warmup_steps
         obs = self.faults.inject("obs", carry.env.obs, carry.env_steps + n_envs)
         obs_g = self._part(obs)
         actions_g = [
             g.actions(s, o, k, random_phase)
-            for g, s, o, k in zip(groups, carry.states, obs_g, keys_t, strict=True)
+            for g, s, o, k in zip(groups, carry.states, obs_g, keys.act, strict=True)
         ]
         next_env = jax.vmap(jax.vmap(self.env.step))(carry.env, concat_seeds(actions_g))
         env_steps = carry.env_steps + n_envs
         learn = (~random_phase) & (rounds > 0)
         new_states, metrics = [], []
-        for g, s, k in zip(groups, carry.states, upd_key, strict=True):
+        for g, s, k in zip(groups, carry.states, keys.update, strict=True):
             s, m = jax.lax.cond(
                 learn,
                 lambda st, g=g, k=k: g.updates(st, k, env_steps),
@@ -268,7 +274,7 @@ class Program:
         last, steps = jax.lax.scan(
             functools.partial(self._vector_step, progress.rounds),
             StepCarry(states, env_states, progress.env_steps, progress.updates),
-            (step_keys, upd_keys),
+            StepKeys(step_keys, upd_keys),
         )
         ends = [
             g.end_round(s, r, m, steps.learn, b, f, progress.env_steps)
