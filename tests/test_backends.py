@@ -49,9 +49,11 @@ def test_config_validation_reads_the_table():
             assert problems == ["collision 'original' runs only on the mujoco backend"]
 
 
-def test_cli_help_lists_the_table():
+def test_cli_help_names_every_backend_of_the_table():
+    """The flags' help is the TrainConfig field docstring: it must keep naming every backend."""
     parser = build_parser()
     sub = next(a for a in parser._actions if a.dest == "command")
     for command in ("train", "demo"):
         backend = next(a for a in sub.choices[command]._actions if a.dest == "backend")
-        assert backend.help == "auto | mjx | warp | mujoco" == backends.help_text()
+        assert all(f"'{name}'" in backend.help for name in backends.choices()), backend.help
+    assert backends.help_text() == "auto | mjx | warp | mujoco"
