@@ -29,9 +29,11 @@ from mjx_vcf.channels.vlm_device import VLMInputs, VLMOut
 from mjx_vcf.learner.replay import buffer
 from mjx_vcf.program.group import Group, SeedState
 from mjx_vcf.vlm.core.metrics import VLMMetrics
-from mjx_vcf.vlm.core.types import EpisodeRecord, raise_if_fatal
+from mjx_vcf.vlm.core.types import BUDGET_FAILURES, EpisodeRecord, raise_if_fatal
 from mjx_vcf.vlm.providers.anthropic_backend import AnthropicConfig
-from mjx_vcf.vlm.providers.factory import make_provider, preflight
+from mjx_vcf.vlm.providers.deadline import RetryPolicy
+from mjx_vcf.vlm.providers.factory import abort_calls, make_provider, preflight
+from mjx_vcf.vlm.providers.openai_backend import OpenAICompatConfig
 from mjx_vcf.vlm.providers.pricing import CostGuard
 from mjx_vcf.vlm.runtime.gate import CallGate, GateConfig
 from mjx_vcf.vlm.runtime.worker import PipelineConfig, VLMWorkerPool
@@ -61,6 +63,11 @@ class _LazyStates(Mapping):
 
 
 CASSETTE_FILE = "cassette.jsonl"
+
+END_WAIT_S = 10.0
+"""How long a finished run waits at most for its VLM calls in flight (their answers can no longer
+train anything; the wait only lets them be counted as what they were). Never more than one call's
+own deadline."""
 
 
 def _cassette_path(path: str | None) -> str | None:
@@ -95,7 +102,12 @@ class HostVLMChannel:
             guard=self.guard,
             base_url=v.base_url,
             anthropic=AnthropicConfig(timeout_s=v.timeout_s, max_retries=v.max_retries),
+            openai=OpenAICompatConfig(timeout_s=v.timeout_s, max_retries=v.max_retries),
         )
+        self.provider = provider
+        self.end_wait_s = min(END_WAIT_S, RetryPolicy(v.timeout_s, v.max_retries).total_s)
+        self.ended: dict[str, int] = {}
+        self._final_counts: dict[str, int] | None = None
         preflight(provider)  # a rejected key or unknown model stops here, before the run starts
         self.provider_name, self.model = provider.name, provider.model
         variant = None
@@ -206,23 +218,17 @@ class HostVLMChannel:
         return states, totals
 
     def summary(self) -> dict[str, Any]:
-        """What the channel got from the VLM over the run, for summary.json: calls, answers that
-        arrived and parsed, failures by kind, and a ``warning`` when any call failed or no call
-        gave a usable answer (None otherwise)."""
-        c = dict(self.metrics.counts)
-        calls, answered, parsed = c.get("calls", 0), c.get("answered", 0), c.get("parsed", 0)
+        """What the channel got from the VLM over the run, for summary.json: calls (those still in
+        flight when the run ended included, as ``abandoned``), answers that arrived and parsed,
+        failures by kind, calls the cost guard refused (``budget_refused``), and a ``warning`` when
+        any call failed or no call gave a usable answer (None otherwise)."""
+        c = dict(self.metrics.counts if self._final_counts is None else self._final_counts)
+        abandoned = self.ended.get("abandoned", 0)
+        calls, answered, parsed = c.get("calls", 0) + abandoned, c.get("answered", 0), c.get("parsed", 0)
         failures = {k.split("/", 1)[1]: n for k, n in sorted(c.items()) if k.startswith("failures/")}
-        warning = None
-        who = f"VLM channel ({self.provider_name} {self.model})"
-        if calls == 0:
-            warning = f"{who} made no call: no failed episode reached it; every episode used plain HER"
-        elif parsed == 0 or failures:
-            kinds = ", ".join(f"{k} {n}" for k, n in sorted(failures.items(), key=lambda kv: -kv[1]))
-            warning = (
-                f"{who}: {parsed} of {calls} calls gave a usable answer"
-                + (" (no VLM answer at all)" if parsed == 0 else "")
-                + (f"; failures, which fell back to HER: {kinds}" if kinds else "")
-            )
+        if abandoned:
+            failures["abandoned"] = abandoned
+        refused = sum(failures.get(k, 0) for k in BUDGET_FAILURES)
         return {
             "provider": self.provider_name,
             "model": self.model,
@@ -230,9 +236,31 @@ class HostVLMChannel:
             "answered": answered,
             "parsed": parsed,
             "failures": failures,
+            "budget_refused": refused,
+            "cancelled": self.ended.get("cancelled", 0),
             "no_answer": parsed == 0,
-            "warning": warning,
+            "warning": self._warning(calls, parsed, failures, refused),
         }
+
+    def _warning(self, calls: int, parsed: int, failures: dict[str, int], refused: int) -> str | None:
+        """One line on what went wrong with the VLM over the run (None when nothing did)."""
+        who = f"VLM channel ({self.provider_name} {self.model})"
+        cancelled = self.ended.get("cancelled", 0)
+        if calls == 0 and cancelled:
+            return f"{who} made no call: the run ended before its {cancelled} queued episodes reached it"
+        if calls == 0:
+            return f"{who} made no call: no failed episode reached it; every episode used plain HER"
+        if parsed and not failures:
+            return None
+        kinds = ", ".join(
+            f"{k} {n}" for k, n in sorted(failures.items(), key=lambda kv: -kv[1]) if k not in BUDGET_FAILURES
+        )
+        return (
+            f"{who}: {parsed} of {calls} calls gave a usable answer"
+            + (" (no VLM answer at all)" if parsed == 0 else "")
+            + (f"; failures, which fell back to HER: {kinds}" if kinds else "")
+            + (f"; the cost guard refused {refused} calls (budget spent), never sent" if refused else "")
+        )
 
     def _pack(self, rows_per_seed: list[list[tuple[Any, dict]]]) -> VLMInputs:
         """Pad each seed's answers to the queue size and stack over seeds (host numpy)."""
@@ -331,4 +359,10 @@ class HostVLMChannel:
         return out
 
     def close(self) -> None:
-        self.pool.close(wait=False)
+        """End of the run: wait up to ``end_wait_s`` for the calls in flight, count those still
+        running as abandoned, then shut their connections so that they cannot delay the exit."""
+        if self._final_counts is not None:
+            return
+        self.ended = self.pool.finish(self.end_wait_s)
+        self._final_counts = dict(self.metrics.counts)  # before the abort turns them into errors
+        abort_calls(self.provider)

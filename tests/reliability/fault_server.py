@@ -4,8 +4,11 @@ Point the real SDK at it (``vlm.base_url``) and every ``POST /v1/messages`` is a
 next *mode* of a cyclic schedule: a well-formed answer, or one of the faults a real endpoint
 produces (429/529 storms, connection resets, truncated bodies, wrong content types, slow answers
 past the client timeout) or a model can produce (prompt-injected text, extra keys, NaN, the other
-template's answer, an answer meant for another episode). Well-formed answers are random but
-valid: a failure keyframe for LOCALISE, a random action sequence for ACTION.
+template's answer, an answer meant for another episode), or a hostile server can (an answer
+dripped one byte at a time, ``retry-after`` values of an hour, -1, nan, an HTTP-date or garbage).
+Well-formed answers are random but valid: a failure keyframe for LOCALISE, a random action
+sequence for ACTION. ``POST /v1/chat/completions`` gets the same modes in the OpenAI-compatible
+shape.
 
 Used by ``tests/reliability/test_vlm_faults.py`` and ``benchmarks/soak.py``. The server bills
 what a real API would (``usage`` of every complete 200 answer, priced like the client does), so
@@ -43,7 +46,22 @@ MODES = (
     "nan_actions",
     "wrong_template",
     "wrong_episode",
+    "drip",
+    "retry_after_huge",
+    "retry_after_negative",
+    "retry_after_nan",
+    "retry_after_date",
+    "retry_after_garbage",
 )
+
+RETRY_AFTER = {
+    "retry_after_huge": "3600",
+    "retry_after_negative": "-1",
+    "retry_after_nan": "nan",
+    "retry_after_date": "Wed, 21 Oct 2099 07:28:00 GMT",
+    "retry_after_garbage": "soon, maybe",
+}
+"""The ``retry-after`` header of each 429 mode (``rate_limited`` sends ``0``)."""
 
 DEFAULT_SCHEDULE = (
     "ok",
@@ -81,15 +99,25 @@ class FaultyMessagesAPI:
     """``with FaultyMessagesAPI(schedule) as api:`` serves on ``api.base_url`` until the block ends."""
 
     def __init__(
-        self, schedule: Sequence[str] = DEFAULT_SCHEDULE, seed: int = 0, slow_s: float = 1.5, model: str = ""
+        self,
+        schedule: Sequence[str] = DEFAULT_SCHEDULE,
+        seed: int = 0,
+        slow_s: float = 1.5,
+        model: str = "",
+        drip_s: float = 0.05,
+        drip_max_s: float = 30.0,
     ):
-        """``slow_s``: how long a ``timeout`` answer waits (set it above the client timeout)."""
+        """``slow_s``: how long a ``timeout`` answer waits (set it above the client timeout).
+        ``drip_s``: the pause between the bytes of a ``drip`` answer, which gives up after
+        ``drip_max_s`` (so a client without a deadline of its own still ends, late)."""
         unknown = set(schedule) - set(MODES)
         if unknown:
             raise ValueError(f"unknown fault modes {sorted(unknown)}; valid: {', '.join(MODES)}")
         self.schedule = tuple(schedule)
         self.slow_s = slow_s
         self.model = model
+        self.drip_s = drip_s
+        self.drip_max_s = drip_max_s
         self._rng = np.random.default_rng(seed)
         self._lock = threading.Lock()
         self._n = 0
@@ -170,21 +198,44 @@ class FaultyMessagesAPI:
                 pass
 
             def _send(
-                self, status: int, body: bytes, ctype: str = "application/json", extra: int = 0
+                self,
+                status: int,
+                body: bytes,
+                ctype: str = "application/json",
+                extra: int = 0,
+                retry_after: str = "0",
             ) -> None:
                 self.send_response(status)
                 self.send_header("content-type", ctype)
                 self.send_header("content-length", str(len(body) + extra))
                 self.send_header("request-id", f"req_fault_{api._n}")
                 if status == 429:
-                    self.send_header("retry-after", "0")
+                    self.send_header("retry-after", retry_after)
                 self.end_headers()
                 self.wfile.write(body)
                 self.wfile.flush()
 
-            def _error(self, status: int, kind: str) -> None:
+            def _error(self, status: int, kind: str, retry_after: str = "0") -> None:
                 body = {"type": "error", "error": {"type": kind, "message": f"injected {kind}"}}
-                self._send(status, json.dumps(body).encode())
+                self._send(status, json.dumps(body).encode(), retry_after=retry_after)
+
+            def _drip(self, body: bytes) -> None:
+                """The whole response, status line first, one byte per ``drip_s``, until the client
+                hangs up or ``drip_max_s`` has passed."""
+                head = (
+                    f"HTTP/1.1 200 OK\r\ncontent-type: application/json\r\n"
+                    f"content-length: {len(body)}\r\n\r\n"
+                ).encode()
+                end = time.monotonic() + api.drip_max_s
+                try:
+                    for byte in head + body:
+                        if time.monotonic() > end:
+                            break
+                        self.connection.sendall(bytes([byte]))
+                        time.sleep(api.drip_s)
+                except OSError:
+                    pass
+                self.close_connection = True
 
             def do_POST(self) -> None:
                 raw = self.rfile.read(int(self.headers.get("content-length", 0)))
@@ -192,27 +243,23 @@ class FaultyMessagesAPI:
                     if self.headers.get(name):
                         api.credentials.add(self.headers[name])
                 request = json.loads(raw or b"{}")
-                required = (
-                    request.get("output_config", {}).get("format", {}).get("schema", {}).get("required", [])
-                )
-                template = "ACTION" if "actions" in required else "LOCALISE"
+                openai = self.path.rstrip("/").endswith("/chat/completions")
+                if openai:
+                    schema = request.get("response_format", {}).get("json_schema", {}).get("schema", {})
+                else:
+                    schema = request.get("output_config", {}).get("format", {}).get("schema", {})
+                template = "ACTION" if "actions" in schema.get("required", []) else "LOCALISE"
                 content = request.get("messages", [{}])[0].get("content", [])
-                images = sum(1 for block in content if block.get("type") == "image")
+                images = sum(1 for block in content if block.get("type") in ("image", "image_url"))
                 mode, text = api._next(template, images)
                 model = request.get("model", api.model)
-                message = {
-                    "id": f"msg_fault_{mode}",
-                    "type": "message",
-                    "role": "assistant",
-                    "model": model,
-                    "content": [{"type": "text", "text": text}],
-                    "stop_reason": "end_turn",
-                    "stop_sequence": None,
-                    "usage": {**USAGE, "cache_creation_input_tokens": 0, "cache_read_input_tokens": 0},
-                }
-                body = json.dumps(message).encode()
+                body = _openai_body(text, model, mode) if openai else _anthropic_body(text, model, mode)
                 if mode == "rate_limited":
                     self._error(429, "rate_limit_error")
+                elif mode in RETRY_AFTER:
+                    self._error(429, "rate_limit_error", RETRY_AFTER[mode])
+                elif mode == "drip":
+                    self._drip(body)
                 elif mode == "overloaded":
                     self._error(529, "overloaded_error")
                 elif mode == "reset":  # RST instead of an answer
@@ -239,6 +286,33 @@ class FaultyMessagesAPI:
                     self._send(200, body)
 
         return Handler
+
+
+def _anthropic_body(text: str, model: str, mode: str) -> bytes:
+    """A Messages API answer carrying ``text``."""
+    message = {
+        "id": f"msg_fault_{mode}",
+        "type": "message",
+        "role": "assistant",
+        "model": model,
+        "content": [{"type": "text", "text": text}],
+        "stop_reason": "end_turn",
+        "stop_sequence": None,
+        "usage": {**USAGE, "cache_creation_input_tokens": 0, "cache_read_input_tokens": 0},
+    }
+    return json.dumps(message).encode()
+
+
+def _openai_body(text: str, model: str, mode: str) -> bytes:
+    """A chat-completions answer carrying ``text``."""
+    completion = {
+        "id": f"chatcmpl_fault_{mode}",
+        "object": "chat.completion",
+        "model": model,
+        "choices": [{"index": 0, "message": {"role": "assistant", "content": text}, "finish_reason": "stop"}],
+        "usage": {"prompt_tokens": USAGE["input_tokens"], "completion_tokens": USAGE["output_tokens"]},
+    }
+    return json.dumps(completion).encode()
 
 
 def summary(api: FaultyMessagesAPI) -> dict[str, Any]:

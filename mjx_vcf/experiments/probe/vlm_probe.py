@@ -34,7 +34,14 @@ from mjx_vcf.errors import PREFIX, ConfigError, OneLineParser, UserError, check_
 from mjx_vcf.host.runlog import write_json_atomic, write_text_atomic
 from mjx_vcf.vlm.core.keyframes import KeyframeConfig, KeyframeRenderer
 from mjx_vcf.vlm.core.metrics import VLMMetrics
-from mjx_vcf.vlm.core.types import PROPOSAL_VARIANTS, EpisodeRecord, VLMResult, canonical_task, raise_if_fatal
+from mjx_vcf.vlm.core.types import (
+    PROPOSAL_VARIANTS,
+    EpisodeRecord,
+    VLMResult,
+    budget_refused,
+    canonical_task,
+    raise_if_fatal,
+)
 from mjx_vcf.vlm.providers.anthropic_backend import MissingAPIKeyError
 from mjx_vcf.vlm.providers.factory import make_provider, preflight
 from mjx_vcf.vlm.providers.local import GeometricProvider
@@ -167,10 +174,16 @@ class ProbeReport:
 
         return (
             f"{r['variant']:<14}{r['provider'] + ':' + r['model']:<36}n={r['n']:<3}"
-            f"parse {r['parsed']}/{r['n']}  plausibility {ms(r['plausibility_mean'], r['plausibility_se'])}  "
+            f"parse {r['parsed']}/{r['n']}{budget_note(r.get('budget_refused', 0))}  plausibility {ms(r['plausibility_mean'], r['plausibility_se'])}  "
             f"goal-progress {ms(r['goal_progress_mean'], r['goal_progress_se'])}  teleport {r['teleport']}  "
             f"verified {r['verified']}  ${r['cost_usd']:.4f}"
         )
+
+
+def budget_note(refused: int) -> str:
+    """`` (N refused: budget spent)`` beside a parse count, so a spent budget never reads as a
+    model that cannot answer; empty when the cost guard refused nothing."""
+    return f" ({refused} refused: budget spent)" if refused else ""
 
 
 def run_probe(
@@ -308,6 +321,9 @@ def _summarise(
         "n": n,
         "parsed": parsed,
         "parse_rate": parsed / n if n else float("nan"),
+        "budget_refused": sum(
+            budget_refused((r["localisation"], r["proposal"], r["judgement"])) for r in rows
+        ),
         "plausibility_mean": plaus[0],
         "plausibility_se": plaus[1],
         "goal_progress_mean": prog[0],

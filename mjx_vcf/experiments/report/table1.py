@@ -14,7 +14,7 @@ from typing import Any
 from mjx_vcf.errors import UserError
 from mjx_vcf.experiments.report.stats import fisher_contrast, seed_stats
 from mjx_vcf.experiments.report.tables import md_table
-from mjx_vcf.vlm.core.types import TELEPORT_RADIUS_M
+from mjx_vcf.vlm.core.types import TELEPORT_RADIUS_M, budget_refused
 
 PROBE_VARIANT_ORDER = ("NARRATIVE", "ACTION", "ACHIEVED_GOAL", "ALL")
 """Table 1's row order."""
@@ -96,6 +96,10 @@ def table1_rows(runs: Sequence[ProbeRun]) -> list[dict[str, Any]]:
                 "runs": [run.path for run in members],
                 "n": len(eps),
                 "parsed": sum(bool(p.get("ok")) for p in props),
+                "budget_refused": sum(
+                    budget_refused((ep.get("localisation"), ep.get("proposal"), ep.get("judgement")))
+                    for ep in eps
+                ),
                 "plausibility": seed_stats(plaus).to_json(),
                 "goal_progress": seed_stats(prog).to_json(),
                 "teleport_collapsed": collapsed,
@@ -165,6 +169,7 @@ def table1_section(
                     "envs",
                     "n",
                     "parsed",
+                    "budget-refused",
                     "plausibility",
                     "goal-progress",
                     "teleport-collapse",
@@ -178,6 +183,7 @@ def table1_section(
                         ", ".join(r["envs"]),
                         r["n"],
                         f"{r['parsed']}/{r['n']}",
+                        f"{r['budget_refused']}/{r['n']}",
                         _fmt_ms(r["plausibility"]),
                         _fmt_ms(r["goal_progress"]),
                         fmt_teleport(r["teleport_collapsed"], r["teleport_n"]),
@@ -188,7 +194,9 @@ def table1_section(
             )
         )
         lines.append(
-            "\nTeleport-collapse: corrective positions within 5 cm of the desired goal, among parsed proposals "
+            "\nBudget-refused: episodes with a call our cost guard refused (run budget spent or the "
+            "per-call cap), never sent, so they say nothing about the model. "
+            "Teleport-collapse: corrective positions within 5 cm of the desired goal, among parsed proposals "
             "that carry a position. Row ids for a contrast: " + ", ".join(f"`{r['id']}`" for r in rows) + "."
         )
         if contrast:

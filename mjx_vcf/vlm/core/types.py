@@ -384,6 +384,16 @@ class VLMResult:
         return _jsonable(dataclasses.asdict(self))
 
 
+BUDGET_FAILURES: frozenset[str] = frozenset({FailureKind.BUDGET_EXHAUSTED.value, FailureKind.COST_CAP.value})
+"""Calls our own cost guard refused: never sent, so no evidence about the model."""
+
+
+def budget_refused(results: Sequence[Mapping[str, Any] | None]) -> bool:
+    """Whether any of an episode's call results (``VLMResult.to_json()`` dicts) was refused by
+    the cost guard: such an episode says nothing about the model, so tables count it apart."""
+    return any(r is not None and r.get("failure") in BUDGET_FAILURES for r in results)
+
+
 def _jsonable(x: Any) -> Any:
     if isinstance(x, dict):
         return {k: _jsonable(v) for k, v in x.items()}

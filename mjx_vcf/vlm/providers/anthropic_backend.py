@@ -10,9 +10,11 @@ outputs for every current model (4.5 generation on) and tool use for the legacy 
 :data:`TOOL_USE_MODELS`; newer models (e.g. Sonnet 5.5) reject forced tool use, older ones lack
 structured outputs.
 
-Retries: the SDK retries 408/409/429/5xx (529 overload included) and connection errors/timeouts
-with exponential backoff (0.5 s doubling to 8 s, jittered, ``retry-after`` honoured), up to
-``max_retries`` times; ``timeout_s`` bounds each attempt. What still fails becomes a typed failure.
+Retries: ours, not the SDK's (its own are off: it would honour a ``retry-after`` of an hour).
+429/5xx (529 overload included), connection errors and timeouts are retried with exponential
+backoff (0.5 s doubling to 8 s, jittered, ``retry-after`` honoured up to 8 s), up to
+``max_retries`` times; ``timeout_s`` bounds each attempt end to end and the whole call has one
+deadline (:mod:`~mjx_vcf.vlm.providers.deadline`). What still fails becomes a typed failure.
 
 Cost: see :mod:`mjx_vcf.vlm.providers.pricing`; the guard is consulted before every call and settled after.
 """
@@ -29,6 +31,7 @@ from typing import Any, Literal
 
 from mjx_vcf.vlm.core.query import Query, RawAnswer
 from mjx_vcf.vlm.core.types import FailureKind, Usage, fatal_error
+from mjx_vcf.vlm.providers.deadline import Failed, RetryPolicy, call_with_retries, deadline_client
 from mjx_vcf.vlm.providers.pricing import (
     ANTHROPIC_PRICES,
     CostGuard,
@@ -71,9 +74,11 @@ class AnthropicConfig:
     base_url: str | None = None
     """API base URL (None: the SDK default / ``ANTHROPIC_BASE_URL``)."""
     timeout_s: float = 60.0
-    """Per-attempt request timeout."""
+    """One attempt end to end: connect, send, the whole answer."""
     max_retries: int = 4
-    """SDK retries on 408/409/429/5xx/529, connection errors and timeouts."""
+    """Retries on 429/5xx/529, connection errors and timeouts (all within one call deadline)."""
+    max_backoff_s: float = 8.0
+    """The longest wait between attempts, whatever the server's ``retry-after`` asks for."""
     output_mode: Literal["auto", "json_schema", "tool"] = "auto"
     """How the answer is constrained (see module docstring)."""
     per_call_cap_usd: float | None = 0.05
@@ -192,11 +197,15 @@ class AnthropicBackend:
         self.mode = resolve_output_mode(config)
         self.guard = guard or CostGuard(config.per_call_cap_usd, config.run_budget_usd)
         self._transform = anthropic.transform_schema
+        self._network = None
+        if http_client is None:
+            http_client, self._network = deadline_client(config.timeout_s)
+        self.policy = RetryPolicy(config.timeout_s, config.max_retries, max_backoff_s=config.max_backoff_s)
         self._client = anthropic.Anthropic(
             api_key=key,
             base_url=config.base_url,
             timeout=config.timeout_s,
-            max_retries=config.max_retries,
+            max_retries=0,
             http_client=http_client,
         )
 
@@ -302,15 +311,24 @@ class AnthropicBackend:
             return held
         t0 = time.monotonic()
         cost = 0.0
+        params = self.request_params(query, held.max_output_tokens)
         try:
-            raw = self._client.messages.with_raw_response.create(
-                **self.request_params(query, held.max_output_tokens)
-            )
+            outcome = call_with_retries(lambda: self._attempt(params), self.policy, aborted=self._aborted)
+            if isinstance(outcome.result, Failed):
+                failure = outcome.result
+                return RawAnswer(
+                    None,
+                    failure=failure.kind,
+                    error=failure.error,
+                    latency_s=time.monotonic() - t0,
+                    retries=outcome.retries,
+                    model=self.model,
+                )
             answer = self._answer(
-                raw.parse(),
+                outcome.result,
                 False,
                 latency_s=time.monotonic() - t0,
-                retries=raw.retries_taken,
+                retries=outcome.retries,
                 downsized=held.downsized,
             )
             cost = answer.cost_usd
@@ -320,6 +338,26 @@ class AnthropicBackend:
             return RawAnswer(None, failure=kind, error=msg, latency_s=time.monotonic() - t0, model=self.model)
         finally:
             self.guard.settle(held, cost)
+
+    def _attempt(self, params: dict[str, Any]) -> Any:
+        """One ``messages.create``: the parsed Message, or why it failed (with ``retry-after``)."""
+        import anthropic
+
+        try:
+            return self._client.messages.create(**params)
+        except anthropic.APIError as e:
+            kind, msg = classify_exception(e)
+            response = getattr(e, "response", None)
+            retry_after = response.headers.get("retry-after") if response is not None else None
+            return Failed(kind, msg, retry_after)
+
+    def _aborted(self) -> bool:
+        return self._network is not None and self._network.aborted
+
+    def abort(self) -> None:
+        """End the calls in flight now (the run is over); later calls fail at once."""
+        if self._network is not None:
+            self._network.abort()
 
     # -- Message Batches -------------------------------------------------------------------------
     def submit_batch(self, queries: Sequence[Query]) -> BatchHandle:

@@ -96,14 +96,30 @@ def make_provider(
     return VLMProvider(backend, query, metrics=metrics, env_for=env_for)
 
 
-def preflight(provider: Provider) -> None:
-    """Check the live backend behind ``provider`` (through a cache or a recording cassette) with
-    its ``preflight()``, if it has one: raises :class:`~mjx_vcf.vlm.core.types.VLMSetupError` for a
-    rejected key or an unknown model. Rule-based and replay providers make no call."""
+def _backend_method(provider: Provider, name: str) -> Callable[[], None] | None:
+    """The method ``name`` of the first backend behind ``provider`` (through a cache or a
+    recording cassette) that has one; None for rule-based and replay providers."""
     backend = getattr(provider, "backend", None)
     while backend is not None:
-        check = getattr(backend, "preflight", None)
-        if check is not None:
-            check()
-            return
+        method = getattr(backend, name, None)
+        if method is not None:
+            return method
         backend = getattr(backend, "inner", None)
+    return None
+
+
+def preflight(provider: Provider) -> None:
+    """Check the live backend behind ``provider`` with its ``preflight()``, if it has one: raises
+    :class:`~mjx_vcf.vlm.core.types.VLMSetupError` for a rejected key or an unknown model.
+    Rule-based and replay providers make no call."""
+    check = _backend_method(provider, "preflight")
+    if check is not None:
+        check()
+
+
+def abort_calls(provider: Provider) -> None:
+    """End the live backend's calls in flight now (their sockets shut down; later calls fail at
+    once), so that nothing the run no longer needs holds up its exit."""
+    abort = _backend_method(provider, "abort")
+    if abort is not None:
+        abort()

@@ -7,7 +7,8 @@ same request shape works for hosted OpenAI-compatible APIs; give a ``price`` to 
 cost-capped like Anthropic's (a local server costs nothing, so by default no guard applies).
 
 Retries: 429, 5xx, timeouts and connection errors, with exponential backoff (``backoff_s``
-doubling to ``max_backoff_s``; ``Retry-After`` honoured), ``max_retries`` times.
+doubling to ``max_backoff_s``; ``Retry-After`` honoured up to ``max_backoff_s``), ``max_retries``
+times, all within one call deadline (:mod:`~mjx_vcf.vlm.providers.deadline`).
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ import base64
 import dataclasses
 import json
 import os
-import random
 import time
 from collections.abc import Callable
 from typing import Any
@@ -25,6 +25,7 @@ import httpx2
 
 from mjx_vcf.vlm.core.query import Query, RawAnswer
 from mjx_vcf.vlm.core.types import FailureKind, Usage
+from mjx_vcf.vlm.providers.deadline import Failed, RetryPolicy, call_with_retries, deadline_client
 from mjx_vcf.vlm.providers.pricing import CostGuard, ModelPrice, estimate_input_tokens
 from mjx_vcf.vlm.providers.redact import register_secret, scrub
 
@@ -42,7 +43,8 @@ class OpenAICompatConfig:
     api_key_env: str | None = None
     """Environment variable with a bearer token (None: no auth, as for a local server)."""
     timeout_s: float = 120.0
-    """Per-attempt timeout (local servers can be slow on the first request)."""
+    """One attempt end to end: connect, send, the whole answer (local servers can be slow on the
+    first request)."""
     max_retries: int = 3
     """Retries on 429/5xx/timeouts/connection errors."""
     backoff_s: float = 0.5
@@ -61,13 +63,19 @@ class OpenAICompatConfig:
     """Run budget, applied only when ``price`` is set."""
 
 
-def _retry_after(response: httpx2.Response | None) -> float | None:
-    if response is None:
-        return None
-    try:
-        return float(response.headers.get("retry-after", ""))
-    except ValueError:
-        return None
+def _status_failure(code: int) -> FailureKind:
+    """The failure kind of a non-200 HTTP status."""
+    if code == 429:
+        return FailureKind.RATE_LIMITED
+    if code >= 500:
+        return FailureKind.SERVER_ERROR
+    if code in (401, 403):
+        return FailureKind.AUTH
+    if code == 404:
+        return FailureKind.NOT_FOUND
+    if code in (400, 413, 422):
+        return FailureKind.BAD_REQUEST
+    return FailureKind.API_ERROR
 
 
 class OpenAICompatBackend:
@@ -92,7 +100,13 @@ class OpenAICompatBackend:
                 raise RuntimeError(f"${config.api_key_env} is not set")
             register_secret(key)
             headers["authorization"] = f"Bearer {key}"
-        self._client = http_client or httpx2.Client(timeout=config.timeout_s)
+        self._network = None
+        if http_client is None:
+            http_client, self._network = deadline_client(config.timeout_s)
+        self._client = http_client
+        self.policy = RetryPolicy(
+            config.timeout_s, config.max_retries, config.backoff_s, config.max_backoff_s
+        )
         self._headers = headers
         self._sleep = sleep
         self.guard = None
@@ -144,47 +158,41 @@ class OpenAICompatBackend:
 
     def _post_with_retries(self, body: dict[str, Any]) -> RawAnswer:
         url = self.config.base_url.rstrip("/") + "/chat/completions"
-        failure, error = FailureKind.INTERNAL, ""
-        for attempt in range(self.config.max_retries + 1):
-            response: httpx2.Response | None = None
-            try:
-                response = self._client.post(
-                    url, json=body, headers=self._headers, timeout=self.config.timeout_s
-                )
-            except httpx2.TimeoutException as e:
-                failure, error = FailureKind.TIMEOUT, f"timeout: {e}"
-            except httpx2.TransportError as e:
-                failure, error = FailureKind.CONNECTION, f"{type(e).__name__}: {e}"
-            else:
-                code = response.status_code
-                if code == 200:
-                    return self._parse(response, attempt)
-                failure = (
-                    FailureKind.RATE_LIMITED
-                    if code == 429
-                    else FailureKind.SERVER_ERROR
-                    if code >= 500
-                    else FailureKind.AUTH
-                    if code in (401, 403)
-                    else FailureKind.NOT_FOUND
-                    if code == 404
-                    else FailureKind.BAD_REQUEST
-                    if code in (400, 413, 422)
-                    else FailureKind.API_ERROR
-                )
-                error = f"HTTP {code}: {response.text[:300]}"
-                if failure not in (FailureKind.RATE_LIMITED, FailureKind.SERVER_ERROR):
-                    break
-            if attempt < self.config.max_retries:
-                delay = _retry_after(response)
-                if delay is None:
-                    delay = min(self.config.backoff_s * 2**attempt, self.config.max_backoff_s) * (
-                        1 - 0.25 * random.random()
-                    )
-                self._sleep(delay)
-        return RawAnswer(
-            None, failure=failure, error=scrub(error), retries=self.config.max_retries, model=self.model
+        outcome = call_with_retries(lambda: self._attempt(url, body), self.policy, self._sleep, self._aborted)
+        if isinstance(outcome.result, Failed):
+            failure = outcome.result
+            return RawAnswer(
+                None,
+                failure=failure.kind,
+                error=scrub(failure.error),
+                retries=outcome.retries,
+                model=self.model,
+            )
+        return self._parse(outcome.result, outcome.retries)
+
+    def _attempt(self, url: str, body: dict[str, Any]) -> httpx2.Response | Failed:
+        """One POST: the 200 response, or why it failed (with the server's ``retry-after``)."""
+        try:
+            response = self._client.post(url, json=body, headers=self._headers, timeout=self.config.timeout_s)
+        except httpx2.TimeoutException as e:
+            return Failed(FailureKind.TIMEOUT, f"timeout: {e}")
+        except httpx2.TransportError as e:
+            return Failed(FailureKind.CONNECTION, f"{type(e).__name__}: {e}")
+        if response.status_code == 200:
+            return response
+        return Failed(
+            _status_failure(response.status_code),
+            f"HTTP {response.status_code}: {response.text[:300]}",
+            response.headers.get("retry-after"),
         )
+
+    def _aborted(self) -> bool:
+        return self._network is not None and self._network.aborted
+
+    def abort(self) -> None:
+        """End the calls in flight now (the run is over); later calls fail at once."""
+        if self._network is not None:
+            self._network.abort()
 
     def _parse(self, response: httpx2.Response, retries: int) -> RawAnswer:
         try:

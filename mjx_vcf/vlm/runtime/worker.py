@@ -114,6 +114,7 @@ class VLMWorkerPool:
         self._done: collections.deque[EpisodeJobResult] = collections.deque()
         self._lock = threading.Lock()
         self._pending = 0
+        self._running = 0
         self._closed = False
         self.counters: collections.Counter[str] = collections.Counter()
 
@@ -122,6 +123,12 @@ class VLMWorkerPool:
         """Jobs submitted and not yet finished."""
         with self._lock:
             return self._pending
+
+    @property
+    def running(self) -> int:
+        """Jobs a worker has started (their calls are in flight) and not yet finished."""
+        with self._lock:
+            return self._running
 
     def submit(self, record: EpisodeRecord) -> bool:
         """Queue one episode; returns False (and counts it) instead of blocking when full."""
@@ -154,6 +161,18 @@ class VLMWorkerPool:
             time.sleep(0.005)
         return self.poll()
 
+    def finish(self, wait_s: float) -> dict[str, int]:
+        """End of the run: wait up to ``wait_s`` for the jobs already running (their results are
+        then counted as what they were), close the pool and cancel the queued ones (never sent).
+        Returns how many were left running (``abandoned``) and how many were ``cancelled``."""
+        deadline = time.monotonic() + wait_s
+        while self.running and time.monotonic() < deadline:
+            time.sleep(0.01)
+        abandoned = self.running
+        self.close(wait=False)  # cancelling runs each queued job's callback, which counts it
+        with self._lock:
+            return {"abandoned": abandoned, "cancelled": self.counters["cancelled"]}
+
     def close(self, wait: bool = True) -> None:
         with self._lock:
             self._closed = True
@@ -173,19 +192,26 @@ class VLMWorkerPool:
 
     # -- internals -------------------------------------------------------------------------------
     def _collect(self, future: concurrent.futures.Future[EpisodeJobResult]) -> None:
-        try:
-            result = future.result()
-        except BaseException as e:  # cancelled or crashed outside _job's own guard
-            result = None
-            logger.error("VLM job lost: %s", scrub(repr(e)))
+        result = None
+        if future.cancelled():  # queued when the pool closed: never sent, counted, not an error
+            outcome = "cancelled"
+        else:
+            try:
+                result = future.result()
+                outcome = "completed"
+            except BaseException as e:  # crashed outside _job's own guard
+                outcome = "lost"
+                logger.error("VLM job lost: %s", scrub(repr(e)))
         with self._lock:
             self._pending -= 1
-            self.counters["completed" if result is not None else "lost"] += 1
+            self.counters[outcome] += 1
         if result is not None:
             self._done.append(result)
 
     def _job(self, record: EpisodeRecord) -> EpisodeJobResult:
         t0 = time.monotonic()
+        with self._lock:
+            self._running += 1
         try:
             return self._run_pipeline(record, t0)
         except Exception as e:  # providers never raise; this guards the pipeline code itself
@@ -201,6 +227,9 @@ class VLMWorkerPool:
                 wall_s=time.monotonic() - t0,
                 error=scrub(f"{type(e).__name__}: {e}"),
             )
+        finally:
+            with self._lock:
+                self._running -= 1
 
     def _run_pipeline(self, record: EpisodeRecord, t0: float) -> EpisodeJobResult:
         p = self.pipeline
