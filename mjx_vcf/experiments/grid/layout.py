@@ -52,8 +52,9 @@ def config_hash(config: Mapping[str, Any]) -> str:
 @dataclasses.dataclass(frozen=True)
 class CellStatus:
     status: str
-    """'done', 'partial', 'pending', 'changed', 'damaged' (config.json unreadable), 'failed' or
-    'not-run-needs-VLM'."""
+    """'done', 'partial', 'pending', 'changed', 'damaged' (config.json unreadable; the report
+    also calls a cell damaged whose logs fail :mod:`mjx_vcf.experiments.report.log_check`), 'failed'
+    or 'not-run-needs-VLM'."""
     detail: str = ""
 
 

@@ -7,7 +7,6 @@ Nothing is trained or evaluated here; every number is a logged one.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -16,6 +15,7 @@ import numpy as np
 
 from mjx_vcf.experiments.grid.layout import NOT_RUN_VLM, cell_status, load_grid, read_runs
 from mjx_vcf.experiments.grid.spec import format_steps
+from mjx_vcf.experiments.report.log_check import log_problems
 from mjx_vcf.experiments.report.stats import SeedStats, seed_stats
 from mjx_vcf.host.runlog import metrics_rows, read_evals, read_summary
 
@@ -142,18 +142,20 @@ def load_cell(out_dir: str, cell: Mapping[str, Any]) -> CellResult:
         os.path.join(run_dir, "metrics.jsonl")
     ):
         return res
-    try:
-        steps, success, seeds = read_evals(run_dir)
-    except json.JSONDecodeError:  # a torn last line of a run killed mid-write (partial cells only)
-        res.detail = "metrics.jsonl has a half-written line; rerun the grid to resume and repair it"
+    summary = read_summary(run_dir) if st.status == "done" else None
+    problems = log_problems(run_dir, summary, res.seeds)
+    if problems:  # no number of a damaged log is shown: it could be any of them
+        res.status = "damaged"
+        more = f" (and {len(problems) - 2} more)" if len(problems) > 2 else ""
+        res.detail = "; ".join(problems[:2]) + more + "; not reported (rerun the cell with --overwrite)"
         return res
+    steps, success, seeds = read_evals(run_dir)
     if len(steps):
         res.steps, res.success, res.seeds = steps, success, list(seeds) or res.seeds
     start, res.resumes = _events(run_dir)
     res.machine = _machine(run_dir, start)
     res.backend = start.get("backend") if start else None
     res.device = start.get("device") if start else None
-    summary = read_summary(run_dir) if st.status == "done" else None
     if summary is not None:  # cell_status validated it; None only if it changed since
         res.wall_s = summary.get("wall_s")
         res.packed_with = summary.get("packed_with")
