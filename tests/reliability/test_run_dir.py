@@ -184,6 +184,8 @@ def test_a_torn_summary_is_not_a_finished_cell(tmp_path):
     (run_dir / "config.json").write_text(json.dumps(config))
     rows = [{"kind": "eval", "env_steps": s, "success_rate": [0.5, 1.0]} for s in (0, 100)]
     (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    csv_rows = [f"{s},{seed},{v}" for s in (0, 100) for seed, v in zip((1, 2), (0.5, 1.0), strict=True)]
+    (run_dir / "eval.csv").write_text("\n".join(["env_steps,seed,success_rate", *csv_rows]) + "\n")
     cell = {"dir": "cells/her/FetchReach", "config_hash": layout.config_hash(config), "seeds": [1, 2]}
     for torn in ('{"env": "FetchReach", "env_st', "[1, 2]", '{"env": "FetchReach"}', ""):
         (run_dir / "summary.json").write_text(torn)
