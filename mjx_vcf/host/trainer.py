@@ -21,6 +21,7 @@ import jax
 import numpy as np
 
 from mjx_vcf.channels.vlm_device import VLMOut
+from mjx_vcf.config import memory
 from mjx_vcf.config.fields import fields_with_role
 from mjx_vcf.config.train import ConfigError, TrainConfig
 from mjx_vcf.host import checkpoint, runlock
@@ -106,6 +107,23 @@ class _Chunk(NamedTuple):
     seconds: float  # until its metrics were on the host
 
 
+def refuse_impossible_sizes(configs: tuple[TrainConfig, ...]) -> None:
+    """Raise ConfigError (one line: the estimate and the memory there is) when the runs' arrays
+    cannot fit, before anything is allocated or compiled (:mod:`mjx_vcf.config.memory`). On a
+    GPU the device's free memory counts; on the CPU, what this process may still allocate."""
+    need = sum((memory.estimate(c) for c in configs[1:]), memory.estimate(configs[0]))
+    device = jax.devices()[0]
+    stats = device.memory_stats() if device.platform != "cpu" else None
+    if stats and "bytes_limit" in stats:
+        free, where = stats["bytes_limit"] - stats.get("bytes_in_use", 0), f"free on {device}"
+    else:
+        free, bound = memory.host_available()
+        where = f"left to this process ({bound})"
+    problem = memory.memory_problem(need, free, where)
+    if problem is not None:
+        raise ConfigError(problem)
+
+
 class Trainer:
     """Host loop: chunks of rounds, evaluation, logging, checkpoints, resume -- of one run, or of a
     pack of runs (:meth:`packed`) that share one Program, each with its own run directory, logs,
@@ -114,6 +132,7 @@ class Trainer:
     def __init__(self, config: TrainConfig, run_dir: str | None = None, mesh: distributed.Mesh | None = None):
         """``mesh`` overrides ``config.devices`` (see mjx_vcf.program.distributed and docs/distributed.md)."""
         config = config.validate()
+        refuse_impossible_sizes((config,))
         mesh = mesh if mesh is not None else distributed.make_mesh(config.devices)
         self._setup((config,), (run_dir or config.out_dir,), Program.shared((config,), mesh), pack=False)
 
@@ -127,6 +146,7 @@ class Trainer:
         configs = tuple(c.validate() for c in configs)
         if len(run_dirs) != len(configs) or len(set(run_dirs)) != len(run_dirs):
             raise ConfigError(f"a pack of {len(configs)} runs needs as many distinct run directories")
+        refuse_impossible_sizes(configs)
         self = cls.__new__(cls)
         self._setup(configs, tuple(run_dirs), Program.shared(configs), pack=True)
         return self
