@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import inspect
 import json
 import logging
 import os
@@ -162,15 +163,26 @@ class _DropOrphanedReads(logging.Filter):
 _quiet_installed = False
 
 
+def _is_orphaned_read(u: Any) -> bool:
+    """Whether an unraisable report is the echo of a failed orbax read: tensorstore's callback on a
+    closed loop, or an orbax read coroutine closed unfinished, which re-raises its read error
+    (a foreign checkpoint's shape mismatch printed ~1,900 lines of these)."""
+    if isinstance(u.exc_value, RuntimeError) and str(u.exc_value) == "Event loop is closed":
+        return True
+    code = getattr(u.object, "cr_code", None)
+    return inspect.iscoroutine(u.object) and code is not None and f"{os.sep}orbax{os.sep}" in code.co_filename
+
+
 @contextlib.contextmanager
 def _quiet_failed_reads() -> Iterator[None]:
     """Drop the echoes of a failed orbax read, which otherwise bury the one ``skipping step`` line.
 
     When a restore fails, the other pending reads of that restore fail too, after orbax closed
     their asyncio loop: tensorstore's callbacks report ``RuntimeError('Event loop is closed')``
-    through ``sys.unraisablehook``, and asyncio logs each orphaned future as "Future exception was
-    never retrieved" when it is collected (hundreds of tracebacks for a trainer state). Only those
-    two are dropped. They are installed before a restore's first read (the siblings of a failing
+    through ``sys.unraisablehook``, orbax's read coroutines closed unfinished re-raise their read
+    error there too, and asyncio logs each orphaned future as "Future exception was never
+    retrieved" when it is collected (hundreds of tracebacks for a trainer state). Only those are
+    dropped (:func:`_is_orphaned_read`). They are installed before a restore's first read (the siblings of a failing
     read echo while it is still failing) and stay for the rest of the process: tensorstore's
     callbacks can still fire on its own threads after the restore returned (about one run in four
     leaked such lines when the filters came on at the first failure and went off at the end)."""
@@ -179,7 +191,7 @@ def _quiet_failed_reads() -> Iterator[None]:
         previous = sys.unraisablehook
 
         def hook(u: Any) -> None:
-            if not (isinstance(u.exc_value, RuntimeError) and str(u.exc_value) == "Event loop is closed"):
+            if not _is_orphaned_read(u):
                 previous(u)
 
         sys.unraisablehook = hook

@@ -156,16 +156,8 @@ class RunLogger:
         with open(self.jsonl_path, "a") as f:
             f.write(json.dumps(record) + "\n")
         if self._tb is not None:
-            for key, value in values.items():
-                arr = np.asarray(value, dtype=np.float64) if _is_numeric(value) else None
-                if arr is None:
-                    continue
-                if arr.ndim == 0:
-                    self._tb.add_scalar(f"{kind}/{key}", float(arr), env_steps)
-                elif arr.ndim == 1 and arr.shape[0] == len(self.seeds):
-                    for seed, v in zip(self.seeds, arr, strict=True):
-                        self._tb.add_scalar(f"{kind}/{key}/seed{seed}", float(v), env_steps)
-                    self._tb.add_scalar(f"{kind}/{key}/mean", float(arr.mean()), env_steps)
+            for tag, v in _tb_scalars(kind, values, self.seeds):
+                self._tb.add_scalar(tag, v, env_steps)
 
     def eval(self, env_steps: int, success: np.ndarray, returns: np.ndarray, wall_s: float) -> None:
         self.write("eval", env_steps, success_rate=success, mean_return=returns, wall_s=wall_s)
@@ -204,6 +196,24 @@ class RunLogger:
     def close(self) -> None:
         if self._tb is not None:
             self._tb.close()
+
+
+def _tb_scalars(kind: str, values: dict[str, Any], seeds: Sequence[int]) -> Iterator[tuple[str, float]]:
+    """(tag, value) of every finite number of a record, per seed and their mean for per-seed
+    arrays. Non-finite ones are left out: they are in metrics.jsonl, and TensorBoard would only
+    warn about each (a VLM run's rates are NaN until its first answer: 21 warnings per run)."""
+    for key, value in values.items():
+        if not _is_numeric(value):
+            continue
+        arr = np.asarray(value, dtype=np.float64)
+        if arr.ndim == 0:
+            points = [(f"{kind}/{key}", float(arr))]
+        elif arr.ndim == 1 and arr.shape[0] == len(seeds):
+            points = [(f"{kind}/{key}/seed{s}", float(v)) for s, v in zip(seeds, arr, strict=True)]
+            points.append((f"{kind}/{key}/mean", float(arr.mean())))
+        else:
+            continue
+        yield from ((tag, v) for tag, v in points if math.isfinite(v))
 
 
 def json_or_none(line: str) -> dict[str, Any] | None:
