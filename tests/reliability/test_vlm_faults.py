@@ -18,7 +18,11 @@ import pytest
 
 from mjx_vcf.config.train import TrainConfig
 from tests.reliability.conftest import rel_config
-from tests.reliability.fault_server import MODES, counterfactuals_accepted, train_through_faulty_api
+from tests.reliability.fault_server import (
+    DEFAULT_SCHEDULE,
+    counterfactuals_accepted,
+    train_through_faulty_api,
+)
 from tests.reliability.harness import rows
 from tests.test_vlm_channel import _as_overrides
 
@@ -60,7 +64,7 @@ def test_training_completes_and_every_fault_is_counted(faulty_run):
     summary, api = faulty_run["summary"], faulty_run["api"]
     assert summary["env_steps_per_seed"] == 1000
     served = api.served
-    assert set(served) == set(MODES), dict(served)  # at least one full cycle of the schedule
+    assert set(served) == set(DEFAULT_SCHEDULE), dict(served)  # at least one full cycle of it
     last = _last_train(faulty_run["run_dir"])
     failures = {k.rsplit("/", 1)[1]: v for k, v in last.items() if k.startswith("vlm_metrics_vlm/failures/")}
     # Transport faults become typed failures after the SDK's retries; bad answers are rejected by
