@@ -67,7 +67,9 @@ CASSETTE_FILE = "cassette.jsonl"
 END_WAIT_S = 10.0
 """How long a finished run waits at most for its VLM calls in flight (their answers can no longer
 train anything; the wait only lets them be counted as what they were). Never more than one call's
-own deadline."""
+own deadline plus :data:`RENDER_SLACK_S`."""
+RENDER_SLACK_S = 5.0
+"""What a call may spend before its deadline starts: rendering its keyframes."""
 
 
 def _cassette_path(path: str | None) -> str | None:
@@ -105,7 +107,7 @@ class HostVLMChannel:
             openai=OpenAICompatConfig(timeout_s=v.timeout_s, max_retries=v.max_retries),
         )
         self.provider = provider
-        self.end_wait_s = min(END_WAIT_S, RetryPolicy(v.timeout_s, v.max_retries).total_s)
+        self.end_wait_s = min(END_WAIT_S, RetryPolicy(v.timeout_s, v.max_retries).total_s + RENDER_SLACK_S)
         self.ended: dict[str, int] = {}
         self._final_counts: dict[str, int] | None = None
         preflight(provider)  # a rejected key or unknown model stops here, before the run starts

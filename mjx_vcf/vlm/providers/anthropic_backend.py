@@ -26,12 +26,12 @@ import dataclasses
 import json
 import os
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
 
 from mjx_vcf.vlm.core.query import Query, RawAnswer
 from mjx_vcf.vlm.core.types import FailureKind, Usage, fatal_error
-from mjx_vcf.vlm.providers.deadline import Failed, RetryPolicy, call_with_retries, deadline_client
+from mjx_vcf.vlm.providers.deadline import Failed, Outcome, RetryPolicy, call_with_retries, deadline_client
 from mjx_vcf.vlm.providers.pricing import (
     ANTHROPIC_PRICES,
     CostGuard,
@@ -313,7 +313,7 @@ class AnthropicBackend:
         cost = 0.0
         params = self.request_params(query, held.max_output_tokens)
         try:
-            outcome = call_with_retries(lambda: self._attempt(params), self.policy, aborted=self._aborted)
+            outcome = self._with_retries(lambda: self._client.messages.create(**params))
             if isinstance(outcome.result, Failed):
                 failure = outcome.result
                 return RawAnswer(
@@ -339,12 +339,17 @@ class AnthropicBackend:
         finally:
             self.guard.settle(held, cost)
 
-    def _attempt(self, params: dict[str, Any]) -> Any:
-        """One ``messages.create``: the parsed Message, or why it failed (with ``retry-after``)."""
+    def _with_retries(self, send: Callable[[], Any]) -> Outcome[Any]:
+        """``send()`` (one SDK request) under the call's deadline and our retry policy."""
+        return call_with_retries(lambda: self._attempt(send), self.policy, aborted=self._aborted)
+
+    @staticmethod
+    def _attempt(send: Callable[[], Any]) -> Any:
+        """One SDK request: its result, or why it failed (with the server's ``retry-after``)."""
         import anthropic
 
         try:
-            return self._client.messages.create(**params)
+            return send()
         except anthropic.APIError as e:
             kind, msg = classify_exception(e)
             response = getattr(e, "response", None)
@@ -378,14 +383,15 @@ class AnthropicBackend:
             requests.append({"custom_id": cid, "params": self.request_params(q, held.max_output_tokens)})
         batch_id = ""
         if requests:
-            try:
-                batch_id = self._client.messages.batches.create(requests=requests).id
-            except Exception as e:
-                kind, msg = classify_exception(e)
+            batches = self._client.messages.batches
+            result = self._with_retries(lambda: batches.create(requests=requests)).result
+            if isinstance(result, Failed):
                 for cid, fp in custom_ids.items():
                     self.guard.settle(reservations[cid], 0.0)
-                    refused[fp] = RawAnswer(None, failure=kind, error=msg, model=self.model)
+                    refused[fp] = RawAnswer(None, failure=result.kind, error=result.error, model=self.model)
                 custom_ids, reservations = {}, {}
+            else:
+                batch_id = result.id
         return BatchHandle(batch_id, custom_ids, reservations, refused)
 
     def collect_batch(self, handle: BatchHandle) -> dict[str, RawAnswer] | None:

@@ -162,16 +162,16 @@ class VLMWorkerPool:
         return self.poll()
 
     def finish(self, wait_s: float) -> dict[str, int]:
-        """End of the run: wait up to ``wait_s`` for the jobs already running (their results are
-        then counted as what they were), close the pool and cancel the queued ones (never sent).
-        Returns how many were left running (``abandoned``) and how many were ``cancelled``."""
+        """End of the run: cancel the queued jobs (never sent), let the running ones finish their
+        current call without starting another, and wait up to ``wait_s`` for them (their results
+        are then counted as what they were). Returns how many were still running (``abandoned``)
+        and how many were ``cancelled``."""
+        self.close(wait=False)  # cancelling runs each queued job's callback, which counts it
         deadline = time.monotonic() + wait_s
         while self.running and time.monotonic() < deadline:
             time.sleep(0.01)
-        abandoned = self.running
-        self.close(wait=False)  # cancelling runs each queued job's callback, which counts it
         with self._lock:
-            return {"abandoned": abandoned, "cancelled": self.counters["cancelled"]}
+            return {"abandoned": self._running, "cancelled": self.counters["cancelled"]}
 
     def close(self, wait: bool = True) -> None:
         with self._lock:
@@ -248,7 +248,7 @@ class VLMWorkerPool:
         elif (not p.localise or p.fallback_to_heuristic) and heuristic.localisation is not None:
             step, source = heuristic.localisation.step, heuristic.provider
         proposal = judgement = None
-        if p.propose is not None and step is not None:
+        if p.propose is not None and step is not None and not self._closed:  # closed: the run is over
             proposal = self.proposer.propose(record, step, p.propose)
             if p.judge and self.judge is not None and proposal.ok and proposal.proposal is not None:
                 judgement = self.judge.judge(record, proposal.proposal)
