@@ -45,9 +45,11 @@ class VLMSettings:
     max_per_round: int = 2
     """Failed episodes per seed and round the training program hands to the host."""
     timeout_s: float = 60.0
-    """Per-attempt request timeout of a live provider."""
+    """One attempt of a live provider, end to end (connect, send, the whole answer); the call, its
+    retries included, has one deadline."""
     max_retries: int = 4
-    """Retries of a live provider on 408/409/429/5xx/529, connection errors and timeouts (with backoff)."""
+    """Retries of a live provider on 429/5xx/529, connection errors and timeouts (with backoff; each
+    wait at most 8 s, whatever the server's retry-after)."""
 
     def __post_init__(self) -> None:
         raise_problems(self.problems())
