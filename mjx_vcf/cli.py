@@ -182,6 +182,9 @@ def _fresh(config: TrainConfig, args: argparse.Namespace, banner: str = "") -> d
     if pid is not None:  # a live writer is named before the directory's content is judged
         raise runlock.RunBusy(run_dir, pid or None, "--out")
     _claim_run_dir(run_dir, args.overwrite, clear=False)
+    from mjx_vcf.host.trainer import refuse_impossible_sizes
+
+    refuse_impossible_sizes((config,))  # before the lock file: a refused size creates nothing
     with runlock.holding([run_dir], "--out"):
         _claim_run_dir(run_dir, args.overwrite)  # again under the lock: a writer may have come between
         if banner:  # once the directory is the run's: a refusal prints only its one line

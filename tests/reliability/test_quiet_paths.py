@@ -1,4 +1,4 @@
-"""The happy path and the recovery path each print only their own lines: a fallback over
+"""The happy path and the recovery path each print only their own lines: a restore into
 checkpoints whose arrays do not fit the run (a shape mismatch: orbax's read coroutines used to
 re-raise ~1,900 lines of tracebacks through ``sys.unraisablehook``), and TensorBoard logging of a
 record with NaN rates (a warning per NaN, 21 per VLM run)."""
@@ -27,13 +27,13 @@ other = {f"w{i}": jnp.zeros(2000) for i in range(200)}
 print("--- restore", file=sys.stderr, flush=True)
 try:
     checkpoint.restore_latest(run, checkpoint.abstract(other))
-except checkpoint.NoCheckpointError as e:
-    print(f"--- none: {e}", file=sys.stderr, flush=True)
+except (checkpoint.NoCheckpointError, checkpoint.UnprovenDamage) as e:
+    print(f"--- refused: {type(e).__name__}", file=sys.stderr, flush=True)
 import gc; gc.collect()
 """
 
 
-def test_a_fallback_over_mismatched_checkpoints_prints_only_its_lines(tmp_path: Path) -> None:
+def test_a_restore_into_mismatched_shapes_prints_only_its_lines(tmp_path: Path) -> None:
     proc = subprocess.run(
         [sys.executable, "-c", CHILD_MISMATCH, str(tmp_path / "run")],
         env=child_env(),
@@ -44,10 +44,8 @@ def test_a_fallback_over_mismatched_checkpoints_prints_only_its_lines(tmp_path: 
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     after = proc.stderr.split("--- restore\n", 1)[1].splitlines()
-    assert len(after) == 3, f"{len(after)} lines:\n" + "\n".join(after[:40])
-    assert after[0].startswith("[checkpoint] skipping step 4 (") and "not compatible" in after[0]
-    assert after[1].startswith("[checkpoint] skipping step 2 (")
-    assert after[2].startswith("--- none: no readable checkpoint among steps [2, 4]")
+    # the arrays match their checksums, so the newest is kept and the restore refused: its one line
+    assert after == ["--- refused: UnprovenDamage"], f"{len(after)} lines:\n" + "\n".join(after[:40])
     assert "Traceback" not in proc.stderr and "Exception ignored" not in proc.stderr
 
 
