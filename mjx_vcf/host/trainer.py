@@ -516,7 +516,10 @@ class Trainer:
     def _summaries(self, progress: Progress, wall: float, attempt: _Attempt) -> list[dict[str, Any]]:
         """Per run, its summary (learning curve plotted, ``summary.json`` written)."""
         p = self.program
-        vlm = attempt.channel.summary() if attempt.channel is not None else None
+        vlm = None
+        if attempt.channel is not None:
+            attempt.channel.close()  # its bounded wait first, so the summary counts the calls in flight
+            vlm = attempt.channel.summary()
         if vlm is not None and vlm["warning"]:  # loud: a run of fallbacks looks like a weak model
             print(f"[train] warning: {vlm['warning']}", file=sys.stderr, flush=True)
         summaries = []
