@@ -15,6 +15,13 @@ import time
 from typing import Any
 
 from mjx_vcf.errors import UserError, check_output_dir, check_seconds, make_output_dir, parse_set
+from mjx_vcf.experiments.grid.cluster import (
+    LAUNCHERS,
+    STORAGE_MODES,
+    RaySettings,
+    check_settings,
+    require_ray,
+)
 from mjx_vcf.experiments.grid.spec import load_spec
 from mjx_vcf.experiments.grid.workers import die_with_parent
 from mjx_vcf.experiments.report.report import build_report
@@ -37,6 +44,7 @@ def cmd_grid(args: argparse.Namespace) -> int:
         check_seconds(value, flag)
     if args.deadline is not None and not math.isfinite(args.deadline):
         raise UserError(f"--deadline must be a finite time, got {args.deadline}")
+    ray_settings = _ray_settings(args)
     # Created now (a dry run only checks): a place no check foresees (/proc) fails as one line.
     (check_output_dir if args.dry_run else make_output_dir)(out_dir, "--out")
     # The persistent compilation cache of this process, before anything compiles; the workers
@@ -73,6 +81,7 @@ def cmd_grid(args: argparse.Namespace) -> int:
         worker_args=worker_args,
         pack=args.pack,
         deadline=deadline,
+        ray_settings=ray_settings,
     )
     # The report is built here, not by the runner: the report reads the grid's files and never
     # the other way round (experiments.report sits above experiments.grid).
@@ -80,6 +89,35 @@ def cmd_grid(args: argparse.Namespace) -> int:
         paths = build_report(out_dir)
         print(f"[grid] report: {paths['results_md']}", flush=True)
     return status
+
+
+def _ray_settings(args: argparse.Namespace) -> RaySettings | None:
+    """The --launcher ray settings (None for the local pool), checked before anything starts."""
+    ray_flags = [
+        f
+        for f in ("address", "gpus_per_unit", "storage", "scratch", "retries")
+        if getattr(args, f) is not None
+    ]
+    if args.launcher == "local":
+        if ray_flags:
+            flags = ", ".join("--" + f.replace("_", "-") for f in ray_flags)
+            raise UserError(f"{flags} only apply with --launcher ray")
+        return None
+    if args.jobs != 1:
+        raise UserError(
+            "--jobs is the local pool's; with --launcher ray, Ray runs as many units as fit (--gpus-per-unit)"
+        )
+    settings = RaySettings(
+        address=args.address,
+        gpus_per_unit=args.gpus_per_unit,
+        storage=args.storage or "auto",
+        scratch=args.scratch,
+        retries=3 if args.retries is None else args.retries,
+    )
+    check_settings(settings)
+    if not args.dry_run:
+        require_ray()
+    return settings
 
 
 def _add_grid(subparsers: Any) -> None:
@@ -120,6 +158,42 @@ def _add_grid(subparsers: Any) -> None:
         action="store_true",
         help="train each env's cells as one packed program (physics compiled once, stepped as one batch; "
         "same numbers as cell-by-cell)",
+    )
+    g.add_argument(
+        "--launcher",
+        choices=LAUNCHERS,
+        default="local",
+        help="local: this machine's worker pool (default); ray: one Ray task per unit on a Ray cluster "
+        "(pip install 'mjx-vcf[ray]'; docs/cluster.md)",
+    )
+    g.add_argument(
+        "--address",
+        metavar="auto|HOST:PORT",
+        help="--launcher ray: the cluster to join (default: start Ray on this machine for the grid)",
+    )
+    g.add_argument(
+        "--gpus-per-unit",
+        type=float,
+        metavar="G",
+        help="--launcher ray: GPUs per cell or pack (default 1, or 0 on a cluster without GPUs; 0.5: two "
+        "units share a GPU; 2: a unit gets two GPUs of one node)",
+    )
+    g.add_argument(
+        "--storage",
+        choices=STORAGE_MODES,
+        help="--launcher ray: auto (default): units write into --out where their node sees it, else return "
+        "their files; shared: every node must see --out; copy: every unit returns its files",
+    )
+    g.add_argument(
+        "--scratch",
+        metavar="DIR",
+        help="--launcher ray: node-local folder for units whose node does not see --out (default <tmp>/mjx-vcf-grid)",
+    )
+    g.add_argument(
+        "--retries",
+        type=int,
+        metavar="N",
+        help="--launcher ray: start a unit again up to N times when its worker or node dies (default 3)",
     )
     g.add_argument(
         "--compile-cache",

@@ -35,6 +35,7 @@ import jax
 
 from mjx_vcf.errors import UserError
 from mjx_vcf.experiments.grid.cells import Cell, plan, select, shard, status_line, write_plan
+from mjx_vcf.experiments.grid.cluster import RaySettings
 from mjx_vcf.experiments.grid.layout import (
     BUSY,
     ERROR_FILE,
@@ -185,6 +186,7 @@ def run_grid(
     worker_args: Sequence[str] = (),
     pack: bool = False,
     deadline: float | None = None,
+    ray_settings: RaySettings | None = None,
 ) -> int:
     """Run every selected cell that is not done; returns the exit status (1 if any cell failed).
 
@@ -193,7 +195,9 @@ def run_grid(
     ``jobs > 1`` trains up to that many cells (or packs) at once, each in its own
     ``mjx-vcf grid --only`` worker process (``worker_args``: the spec path and the options every
     worker repeats). ``deadline`` (a ``time.time()`` value): running programs checkpoint and stop
-    before it (``Trainer.run``), and no cell starts after it."""
+    before it (``Trainer.run``), and no cell starts after it. ``ray_settings``: each unit is a
+    Ray task on a cluster instead (:mod:`mjx_vcf.experiments.grid.ray_pool`), with the same
+    worker command as ``jobs > 1``."""
     cells = plan(spec)
     chosen = select(cells, only)
     if shard_spec:
@@ -253,6 +257,12 @@ def run_grid(
     # paths; parallel workers get the deadline itself through worker_args).
     cutoffs = [t for t in (None if stop_after is None else t_start + stop_after, deadline) if t is not None]
     launch_until = min(cutoffs) if cutoffs else None
+    if ray_settings is not None:
+        # Only here: Ray is an optional extra (the CLI checked that it is installed).
+        from mjx_vcf.experiments.grid.ray_pool import run_ray
+
+        failed = run_ray(units, chosen, statuses, out_dir, worker_args, launch_until, pack, ray_settings)
+        return _finish(t_start, failed)
     if jobs > 1:
         failed = run_parallel(units, chosen, statuses, out_dir, jobs, worker_args, launch_until, pack)
         return _finish(t_start, failed)

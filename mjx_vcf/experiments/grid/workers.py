@@ -9,6 +9,7 @@ cannot catch) takes them with it (:func:`die_with_parent`, in each worker).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import signal
@@ -16,7 +17,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 from mjx_vcf.errors import Terminated
@@ -85,41 +86,49 @@ def run_parallel(
     and resumes / records exactly as a sequential run does; its output goes to
     ``<first cell>/grid_worker.log``. Workers do not preallocate GPU memory
     (XLA_PYTHON_CLIENT_PREALLOCATE=false unless the caller set a memory policy)."""
-    env = {**os.environ, PARENT_ENV: str(os.getpid())}
-    if "XLA_PYTHON_CLIENT_MEM_FRACTION" not in env:
-        env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    env = worker_env(os.environ)
     position = {c.index: i for i, c in enumerate(chosen, 1)}
     queue = [list(u) for u in units]
     running: dict[int, tuple[list[Cell], Any, Any, float, list[int]]] = {}
     # A SIGTERM (a job's `timeout`, a scheduler) must not orphan the workers: orphans keep training
-    # and would race a relaunched grid for the same run directories. Turn it into an exception so
-    # the `finally` below stops them; each resumes from its last checkpoint on the next launch.
-    # (Signal handlers can only be installed from the main thread.)
-    main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
+    # and would race a relaunched grid for the same run directories. It raises, so the `finally`
+    # below stops them; each resumes from its last checkpoint on the next launch.
     try:
-        failed = _drive_workers(
-            queue,
-            running,
-            position,
-            len(chosen),
-            statuses,
-            out_dir,
-            jobs,
-            worker_args,
-            launch_until,
-            env,
-            pack,
-        )
+        with sigterm_raises():
+            failed = _drive_workers(
+                queue,
+                running,
+                position,
+                len(chosen),
+                statuses,
+                out_dir,
+                jobs,
+                worker_args,
+                launch_until,
+                env,
+                pack,
+            )
     finally:
-        if main_thread:
-            signal.signal(signal.SIGTERM, previous)
         stop_workers([proc for _, proc, _, _, _ in running.values()])
     return failed
 
 
 def _raise_terminated(signum: int, frame: Any) -> None:
     raise Terminated(signum, "rerun the same grid command to resume its cells from their checkpoints")
+
+
+@contextlib.contextmanager
+def sigterm_raises() -> Iterator[None]:
+    """Inside the block, SIGTERM raises :class:`Terminated`, so that the caller's cleanup
+    (stopping workers, cancelling tasks) runs before the grid exits. Signal handlers can only be
+    installed from the main thread; elsewhere the block runs unchanged."""
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
+    try:
+        yield
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def stop_workers(procs: Sequence[Any], grace_s: float = 10.0) -> None:
@@ -174,11 +183,7 @@ def _drive_workers(
             before = [len(read_runs(os.path.join(out_dir, c.dir))) for c in unit]
             log_path = os.path.join(out_dir, unit[0].dir, WORKER_LOG)
             log = open(log_path, "a")  # noqa: SIM115 (closed when the worker exits)
-            only = ",".join([*(f"method={c.method}" for c in unit), f"env={unit[0].env}"])
-            cmd = [
-                sys.executable, "-m", "mjx_vcf.cli", "grid", *worker_args, "--out", out_dir,
-                "--only", only, "--no-report", "--quiet", *(["--pack"] if pack else []),
-            ]  # fmt: skip
+            cmd = worker_command(unit, out_dir, worker_args, pack)
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
             running[proc.pid] = (unit, proc, log, time.time(), before)
             for c in unit:
@@ -197,7 +202,7 @@ def _drive_workers(
             del running[pid]
             for c, n_before in zip(unit, before, strict=True):
                 records = read_runs(os.path.join(out_dir, c.dir))
-                outcome = _worker_outcome(records[n_before:], code)
+                outcome = worker_outcome(records[n_before:], code)
                 if is_failure(outcome):
                     failed += 1
                 print(
@@ -208,7 +213,35 @@ def _drive_workers(
     return failed
 
 
-def _worker_outcome(new_records: list[dict[str, Any]], code: int) -> str:
+def worker_command(unit: Sequence[Cell], out_dir: str, worker_args: Sequence[str], pack: bool) -> list[str]:
+    """The command line of the worker that trains ``unit`` (one cell, or a pack of one env's cells)
+    into ``out_dir``: ``mjx-vcf grid SPEC ... --only method=M,...,env=E``, which resumes and records
+    exactly as a sequential run does. ``worker_args`` starts with the spec path."""
+    only = ",".join([*(f"method={c.method}" for c in unit), f"env={unit[0].env}"])
+    return [
+        sys.executable, "-m", "mjx_vcf.cli", "grid", *worker_args, "--out", out_dir,
+        "--only", only, "--no-report", "--quiet", *(["--pack"] if pack else []),
+    ]  # fmt: skip
+
+
+def worker_env(base: Mapping[str, str], gpu_fraction: float | None = None) -> dict[str, str]:
+    """The environment of a worker this process launches: ``base``, this process as the parent the
+    worker dies with (:func:`die_with_parent`), and a GPU memory policy. Workers that share a GPU
+    must not each preallocate most of it (XLA's default), so they allocate on demand -- or, with
+    ``gpu_fraction`` (the share of one GPU a unit was given), take at most that share. A policy
+    the caller set (XLA_PYTHON_CLIENT_MEM_FRACTION) wins."""
+    env = {**base, PARENT_ENV: str(os.getpid())}
+    if "XLA_PYTHON_CLIENT_MEM_FRACTION" in env:
+        return env
+    if gpu_fraction is not None and 0 < gpu_fraction < 1:
+        # Headroom for the CUDA context and the allocator of the other unit on the card.
+        env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.9 * gpu_fraction:.3f}"
+    else:
+        env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    return env
+
+
+def worker_outcome(new_records: list[dict[str, Any]], code: int) -> str:
     """A cell's outcome from the records its worker added (none: it never trained the cell)."""
     if not new_records:
         if code == 0:  # the worker found the cell locked by another live process
