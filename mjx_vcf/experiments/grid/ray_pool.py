@@ -149,7 +149,11 @@ def _run_worker(cmd: Sequence[str], log_path: str, gpu_fraction: float) -> int:
             list(cmd), stdout=log, stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent
         )
         try:
-            return proc.wait()
+            while True:  # short waits: Ray's cancellation is raised between Python bytecodes
+                try:
+                    return proc.wait(timeout=0.5)
+                except subprocess.TimeoutExpired:
+                    continue
         finally:
             stop_workers([proc])
 
@@ -182,7 +186,7 @@ def unit_task(
     files = {} if direct else collect_run_files(work, unit)
     if not direct:
         shutil.rmtree(work, ignore_errors=True)
-    yield {"event": "end", "returncode": code, "files": files}
+    yield {"event": "end", "returncode": code, "files": files, "work": work}
 
 
 def _probe(out_dir: str, token: str) -> dict[str, Any]:
@@ -192,10 +196,17 @@ def _probe(out_dir: str, token: str) -> dict[str, Any]:
 # -- on the driver ----------------------------------------------------------------------------------
 
 
-def write_returned_files(out_dir: str, unit: Sequence[Cell], files: Mapping[str, bytes]) -> None:
+RECORDS_RUN_DIR = ("config.json", "summary.json")
+"""Run files that name their run directory (out_dir, the learning curve's path)."""
+
+
+def write_returned_files(
+    out_dir: str, unit: Sequence[Cell], files: Mapping[str, bytes], work: str | None = None
+) -> None:
     """Write a unit's returned run files into ``out_dir``, each whole or not at all; a cell's
     ``summary.json`` (what makes it done) last, its ``grid_runs.json`` records appended to the
-    ones already there (the scratch run holds only this invocation's)."""
+    ones already there (the scratch run holds only this invocation's). ``work``: the scratch
+    folder the unit trained in, renamed to ``out_dir`` where a run file names it."""
     for c in unit:
         cell_dir = os.path.join(out_dir, c.dir)
         own = {rel: data for rel, data in files.items() if rel.startswith(c.dir + os.sep)}
@@ -209,8 +220,11 @@ def write_returned_files(out_dir: str, unit: Sequence[Cell], files: Mapping[str,
             if os.path.basename(rel) == RUNS_FILE and os.path.dirname(rel) == c.dir:
                 write_json_atomic(path, [*read_runs(cell_dir), *json.loads(own[rel])])
                 continue
+            data = own[rel]
+            if work and os.path.basename(rel) in RECORDS_RUN_DIR:
+                data = data.replace(work.encode(), out_dir.encode())
             with atomic_path(path) as tmp, open(tmp, "wb") as f:
-                f.write(own[rel])
+                f.write(data)
                 f.flush()
                 os.fsync(f.fileno())
 
@@ -279,6 +293,7 @@ def run_ray(
     pool's (the spec path first)."""
     with open(worker_args[0]) as f:
         spec_text = f.read()
+    out_dir = os.path.abspath(out_dir)  # the tasks' working directory is not the driver's
     owns = _connect(settings.address)
     live: dict[Any, UnitRun] = {}
     try:
@@ -419,7 +434,7 @@ def _finish_unit(run: UnitRun, msg: Mapping[str, Any], out_dir: str) -> None:
     """A unit's worker exited: its returned files written (non-shared storage), each cell's
     outcome read back as the local pool reads it."""
     if msg["files"]:
-        write_returned_files(out_dir, run.unit, msg["files"])
+        write_returned_files(out_dir, run.unit, msg["files"], msg["work"])
     run.outcomes = [worker_outcome(os.path.join(out_dir, c.dir), msg["returncode"]) for c in run.unit]
     host = run.started["host"] if run.started else "?"
     for c, outcome in zip(run.unit, run.outcomes, strict=True):
