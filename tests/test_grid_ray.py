@@ -120,6 +120,7 @@ def cluster() -> Iterator[str]:
     """A Ray cluster on 127.0.0.1 started with ``ray start``: a head without CPUs (no unit runs on
     it) and one joined node offering two worker processes; stopped at the end (SIGTERM of the
     blocking ``ray start`` processes, which stop what they started)."""
+    pytest.importorskip("ray")
     ray_cli = os.path.join(os.path.dirname(sys.executable), "ray")
     temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # short: Ray's socket paths have a length limit
     port = _free_port()
@@ -282,7 +283,7 @@ def test_help_imports_neither_ray_nor_jax():
 def test_local_ray_instance_reproduces_the_local_runner(spec_path, local_grid, tmp_path, capsys):
     """ray.init(num_cpus=2) in this process, 2 envs x 2 methods: every cell's eval.csv numbers and
     summary equal the local runner's, with the same grid_runs.json records, and the report builds."""
-    import ray
+    ray = pytest.importorskip("ray")
 
     out = str(tmp_path / "ray")
     temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # short: Ray's socket paths have a length limit

@@ -113,11 +113,18 @@ def sees_token(out_dir: str, token: str) -> bool:
         return False
 
 
-def _write_spec(root: str, spec_name: str, spec_text: str) -> str:
-    """The driver's grid spec, written on the node: its path on the driver may not exist here."""
+def _spec_on_node(root: str, spec_path: str, spec_text: str) -> str:
+    """The driver's grid spec on this node: its own path where the node sees the same file (so the
+    worker's grid.json names it as a local worker's would), else a copy under ``root``."""
+    try:
+        with open(spec_path) as f:
+            if f.read() == spec_text:
+                return spec_path
+    except OSError:
+        pass
     folder = os.path.join(root, "specs", hashlib.sha256(spec_text.encode()).hexdigest()[:12])
     os.makedirs(folder, exist_ok=True)
-    path = os.path.join(folder, spec_name)
+    path = os.path.join(folder, os.path.basename(spec_path))
     with atomic_path(path) as tmp, open(tmp, "w") as f:
         f.write(spec_text)
     return path
@@ -161,7 +168,6 @@ def _run_worker(cmd: Sequence[str], log_path: str, gpu_fraction: float) -> int:
 def unit_task(
     unit: Sequence[Cell],
     worker_args: Sequence[str],
-    spec_name: str,
     spec_text: str,
     out_dir: str,
     token: str,
@@ -179,7 +185,7 @@ def unit_task(
     work = out_dir if direct else os.path.join(root, "units", unit[0].dir.replace(os.sep, "_"))
     if not direct:  # no checkpoint of an earlier attempt is trusted here: restart cleanly
         shutil.rmtree(work, ignore_errors=True)
-    spec_path = _write_spec(root, spec_name, spec_text)
+    spec_path = _spec_on_node(root, worker_args[0], spec_text)
     yield _node_info("shared" if direct else "copy")
     cmd = worker_command(unit, work, [spec_path, *worker_args[1:]], pack)
     code = _run_worker(cmd, os.path.join(work, unit[0].dir, WORKER_LOG), gpu_fraction)
@@ -291,6 +297,7 @@ def run_ray(
 ) -> int:
     """Train ``units`` as Ray tasks; returns how many cells failed. ``worker_args`` are the local
     pool's (the spec path first)."""
+    worker_args = [os.path.abspath(worker_args[0]), *worker_args[1:]]
     with open(worker_args[0]) as f:
         spec_text = f.read()
     out_dir = os.path.abspath(out_dir)  # the tasks' working directory is not the driver's

@@ -262,6 +262,8 @@ def run_grid(
         from mjx_vcf.experiments.grid.ray_pool import run_ray
 
         failed = run_ray(units, chosen, statuses, out_dir, worker_args, launch_until, pack, ray_settings)
+        # A worker on a node that saw only a copy of the spec wrote a plan naming that copy.
+        write_plan(spec, cells, out_dir)
         return _finish(t_start, failed)
     if jobs > 1:
         failed = run_parallel(units, chosen, statuses, out_dir, jobs, worker_args, launch_until, pack)
