@@ -30,26 +30,12 @@ import yaml
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-TINY = {
-    "name": "ray_overhead",
-    "note": "launcher overhead grid",
-    "envs": ["FetchReach"],
-    "methods": ["her", "per", "uniform", "her+per"],
-    "seeds": [42, 123],
-    "total_steps": 400,
-    "backend": "mujoco",
-    "num_envs": 2,
-    "overrides": {
-        "warmup_steps": 100,
-        "eval_every": 200,
-        "eval_episodes": 4,
-        "checkpoint_every": 200,
-        "replay_capacity": 2000,
-        "tensorboard": False,
-        "progress": False,
-        "sac": {"hidden": [32, 32], "batch_size": 32},
-    },
-}
+sys.path.insert(0, ROOT)
+from tests.test_grid import TINY as TEST_GRID  # noqa: E402 (the repository's tiny grid, after the path)
+
+TINY = {**TEST_GRID, "name": "ray_overhead", "methods": ["her", "per", "uniform", "her+per"]}
+"""tests/test_grid.py's tiny FetchReach grid (C-MuJoCo backend, 400 steps), with four runnable
+methods: four units for each launcher."""
 
 FIG1_CELL_MIN = (9.0, 13.1)
 """Minutes of one H200 per Figure-1 cell, alone on the card: 6.5-10.6 min of learning (1.5M env

@@ -26,30 +26,18 @@ import pytest
 import yaml
 
 from mjx_vcf.cli import main
+from tests.test_grid import TINY
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 SPEC = {
+    **TINY,
     "name": "tiny_ray",
     "note": "ray launcher test grid",
-    "reference": os.path.join(ROOT, "experiments", "paper_reference.yaml"),
     "envs": ["FetchReach", "FetchPush"],
     "methods": ["her", "per"],
-    "seeds": [42, 123],
-    "total_steps": 400,
-    "backend": "mujoco",
-    "num_envs": 2,
-    "overrides": {
-        "warmup_steps": 100,
-        "eval_every": 200,
-        "eval_episodes": 4,
-        "checkpoint_every": 200,
-        "replay_capacity": 2000,
-        "tensorboard": False,
-        "progress": False,
-        "sac": {"hidden": [32, 32], "batch_size": 32},
-    },
 }
+"""test_grid.py's tiny grid (its trainer settings, C-MuJoCo backend), 2 envs x 2 methods."""
 TIMING_KEYS = ("wall_s", "compile_s", "startup_s", "learning_curve")
 """summary.json fields that are clocks or paths, not results."""
 WAIT_S = 600
@@ -73,6 +61,11 @@ def _cell(out: str, env: str, method: str) -> str:
 def _runs(run_dir: str) -> list[dict]:
     with open(os.path.join(run_dir, "grid_runs.json")) as f:
         return json.load(f)
+
+
+def _ray_args(out: str, address: str | None, *extra: str) -> list[str]:
+    """``--out OUT --launcher ray [--address A]`` and ``extra``."""
+    return ["--out", out, "--launcher", "ray", *(["--address", address] if address else []), *extra]
 
 
 def _assert_same_numbers(out: str, local: str, cells: list[tuple[str, str]]) -> None:
@@ -309,18 +302,7 @@ def test_non_shared_storage_brings_every_file_back(spec_path, local_grid, cluste
     return their run files; every file the local runner wrote is there, whole, with its numbers,
     and no checkpoint crossed over."""
     out, scratch = str(tmp_path / "copy"), str(tmp_path / "scratch")
-    args = [
-        "--out",
-        out,
-        "--launcher",
-        "ray",
-        "--address",
-        cluster,
-        "--storage",
-        "copy",
-        "--scratch",
-        scratch,
-    ]
+    args = _ray_args(out, cluster, "--storage", "copy", "--scratch", scratch)
     assert main(["grid", spec_path, *args, "--only", "env=FetchReach", "--no-report"]) == 0
     text = capsys.readouterr().out
     assert "storage: copy (forced;" in text and "storage copy" in text
@@ -353,9 +335,7 @@ def test_a_killed_ray_worker_is_retried_and_resumes(spec_path, local_grid, clust
     out = str(tmp_path / "kill")
     run_dir = _cell(out, "FetchReach", "her")
     only = ["--only", "env=FetchReach,method=her"]
-    driver = Driver(
-        [spec_path, "--out", out, "--launcher", "ray", "--address", cluster, "--no-report", *only]
-    )
+    driver = Driver([spec_path, *_ray_args(out, cluster, "--no-report", *only)])
     ray_pid = int(driver.wait_for(r"FetchReach +her .*-> ray task on .* pid (\d+), attempt 1").group(1))
     child = _worker_child(ray_pid)
     _hold_at_checkpoint(run_dir, child)
@@ -377,17 +357,7 @@ def test_an_interrupted_driver_cancels_and_a_relaunch_resumes(
     is cancelled and its worker stopped; the relaunch skips her and resumes per from its
     checkpoint, with the local runner's numbers for both."""
     out = str(tmp_path / "interrupt")
-    args = [
-        "--out",
-        out,
-        "--launcher",
-        "ray",
-        "--address",
-        cluster,
-        "--only",
-        "env=FetchReach",
-        "--no-report",
-    ]
+    args = _ray_args(out, cluster, "--only", "env=FetchReach", "--no-report")
     driver = Driver([spec_path, *args])
     ray_pid = int(driver.wait_for(r"FetchReach +per .*-> ray task on .* pid (\d+)").group(1))
     child = _worker_child(ray_pid)

@@ -314,7 +314,6 @@ def run_ray(
         )
         args = (
             worker_args,
-            os.path.basename(worker_args[0]),
             spec_text,
             out_dir,
             token,
