@@ -269,6 +269,53 @@ def test_help_imports_neither_ray_nor_jax():
     assert out.stdout.strip().endswith("[]"), out.stdout[-300:]
 
 
+def test_returned_files_are_written_whole_and_records_appended(tmp_path, monkeypatch):
+    """The non-shared path's file transfer alone: checkpoints stay behind, the earlier records
+    in grid_runs.json are kept, scratch paths are renamed, and summary.json is written last."""
+    pytest.importorskip("ray")
+    from mjx_vcf.experiments.grid import ray_pool
+    from mjx_vcf.experiments.grid.cells import plan
+    from mjx_vcf.experiments.grid.spec import spec_from_dict
+
+    cell = plan(spec_from_dict(SPEC))[0]
+    work, out = str(tmp_path / "scratch"), str(tmp_path / "out")
+    src = os.path.join(work, cell.dir)
+    os.makedirs(os.path.join(src, "checkpoints", "200"))
+    os.makedirs(os.path.join(src, "tb"))
+    contents = {
+        "config.json": json.dumps({"out_dir": src}),
+        "summary.json": json.dumps({"learning_curve": os.path.join(src, "learning_curve.png")}),
+        "grid_runs.json": json.dumps([{"action": "fresh", "outcome": "done"}]),
+        "eval.csv": "env_steps,seed\n0,42\n",
+        os.path.join("tb", "events"): "x",
+        os.path.join("checkpoints", "200", "state"): "never copied",
+    }
+    for name, text in contents.items():
+        with open(os.path.join(src, name), "w") as f:
+            f.write(text)
+    files = ray_pool.collect_run_files(work, [cell])
+    assert sorted(os.path.relpath(k, cell.dir) for k in files) == sorted(
+        n for n in contents if not n.startswith("checkpoints")
+    )
+    dst = os.path.join(out, cell.dir)
+    os.makedirs(dst)
+    with open(os.path.join(dst, "grid_runs.json"), "w") as f:
+        json.dump([{"action": "fresh", "outcome": "failed: earlier"}], f)
+    order: list[str] = []
+    real_replace = os.replace
+    monkeypatch.setattr(os, "replace", lambda a, b: (order.append(os.path.basename(b)), real_replace(a, b)))
+    ray_pool.write_returned_files(out, [cell], files, work)
+    assert order[-1] == "summary.json" and not glob.glob(os.path.join(dst, "*.tmp*"))
+    assert [r["outcome"] for r in _runs(dst)] == ["failed: earlier", "done"]
+    with open(os.path.join(dst, "config.json")) as f:
+        assert json.load(f)["out_dir"] == dst
+    with open(os.path.join(dst, "summary.json")) as f:
+        assert json.load(f)["learning_curve"] == os.path.join(dst, "learning_curve.png")
+    assert not os.path.exists(os.path.join(dst, "checkpoints"))
+    with open(os.path.join(dst, "tb", "events")) as f:
+        assert f.read() == "x"
+
+
 # -- on a real Ray cluster --------------------------------------------------------------------------
 
 
