@@ -7,9 +7,9 @@ One run trains the same tiny grid (C-MuJoCo backend, a few hundred steps per cel
 a fresh output folder and as its own ``mjx-vcf grid`` process: with the local pool
 (``--jobs K``) and with ``--launcher ray`` (a Ray instance started by the grid for its lifetime,
 K CPUs, so both run K units at once). Both launch the same worker command per unit, so the
-difference of the two grid walls over the number of units is the Ray launcher's cost per unit,
-Ray's start and stop included (also timed alone, ``ray.init`` + ``ray.shutdown`` in a fresh
-process). The projection divides Figure 1's cells over K GPUs from the per-cell GPU times in
+difference is the Ray launcher's cost per unit, Ray's start and stop included (also timed alone,
+``ray.init`` + ``ray.shutdown`` in a fresh process). Each launcher's time per unit outside training (``launch_s_per_unit``) is compared,
+since the training walls swing with the machine's other load. The projection divides Figure 1's cells over K GPUs from the per-cell GPU times in
 experiments/fig1_500k.yaml's cost note (see ``project``).
 """
 
@@ -61,6 +61,16 @@ def _grid_wall(spec: str, out: str, launcher_args: list[str]) -> dict:
     return {"grid_wall_s": wall, "train_wall_s_per_cell": runs}
 
 
+def launch_s_per_unit(run: dict, jobs: int) -> float:
+    """A launcher's time per unit outside training: the grid's wall-clock on ``jobs`` slots less
+    the units' own training walls (each worker's ``Trainer`` construction and run, compile
+    included), over the units. Process start, imports and the launcher's own work are what is left.
+    Training walls are taken out because on a shared machine they swing with the other load far
+    more than the launch costs differ."""
+    walls = run["train_wall_s_per_cell"]
+    return (run["grid_wall_s"] * jobs - sum(walls)) / len(walls)
+
+
 def _ray_start_stop_s(cpus: int) -> float:
     code = (
         "import time, ray\nt = time.perf_counter()\n"
@@ -98,7 +108,9 @@ def main() -> None:
     ray_run = _grid_wall(spec, os.path.join(work, "ray"), ["--launcher", "ray"])
     start_stop = _ray_start_stop_s(args.jobs)
     units = len(TINY["methods"])
-    per_unit = (ray_run["grid_wall_s"] - local["grid_wall_s"]) / units
+    for run in (local, ray_run):
+        run["launch_s_per_unit"] = launch_s_per_unit(run, args.jobs)
+    per_unit = ray_run["launch_s_per_unit"] - local["launch_s_per_unit"]
     import ray
 
     result = {
