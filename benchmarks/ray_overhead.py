@@ -7,10 +7,11 @@ One run trains the same tiny grid (C-MuJoCo backend, a few hundred steps per cel
 a fresh output folder and as its own ``mjx-vcf grid`` process: with the local pool
 (``--jobs K``) and with ``--launcher ray`` (a Ray instance started by the grid for its lifetime,
 K CPUs, so both run K units at once). Both launch the same worker command per unit, so the
-difference is the Ray launcher's cost per unit, Ray's start and stop included (also timed alone,
-``ray.init`` + ``ray.shutdown`` in a fresh process). Each launcher's time per unit outside training (``launch_s_per_unit``) is compared,
-since the training walls swing with the machine's other load. The projection divides Figure 1's cells over K GPUs from the per-cell GPU times in
-experiments/fig1_500k.yaml's cost note (see ``project``).
+difference of their times per unit outside training (``launch_s_per_unit``: training walls swing
+with the machine's other load) is the Ray launcher's cost per unit, Ray's start and stop included
+(also timed alone, ``ray.init`` + ``ray.shutdown`` in a fresh process). The projection divides
+Figure 1's cells over K GPUs from the per-cell GPU times in experiments/fig1_500k.yaml's cost
+note (see ``project``).
 """
 
 from __future__ import annotations
