@@ -26,6 +26,7 @@ import pytest
 import yaml
 
 from mjx_vcf.cli import main
+from mjx_vcf.host import runlock
 from tests.test_grid import TINY
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -357,7 +358,7 @@ def test_non_shared_storage_brings_every_file_back(spec_path, local_grid, cluste
     _assert_same_numbers(out, local_grid, cells)
     for env, method in cells:
         run_dir, local_dir = _cell(out, env, method), _cell(local_grid, env, method)
-        expected = set(os.listdir(local_dir)) - {"checkpoints"} | {"grid_worker.log"}
+        expected = set(os.listdir(local_dir)) - {"checkpoints", runlock.LOCK_FILE} | {"grid_worker.log"}
         assert set(os.listdir(run_dir)) == expected, (env, method)
         for name in ("config.json", "summary.json", "grid_runs.json"):
             with open(os.path.join(run_dir, name)) as f:

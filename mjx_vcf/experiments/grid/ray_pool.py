@@ -13,8 +13,9 @@ adds only what a cluster needs:
 * faults: a unit whose worker, Ray worker or node died is submitted again (up to ``retries``
   times); the final table says how many retries each unit needed;
 * stopping: Ctrl-C or SIGTERM of the driver cancels every task; a cancelled task stops its worker
-  (SIGTERM, then SIGKILL), and a worker whose task process dies is killed with it (Linux
-  ``PR_SET_PDEATHSIG``), so no orphan keeps writing into a run directory a relaunch resumes.
+  (SIGTERM, then SIGKILL), and a worker whose Ray worker process dies dies with it
+  (:func:`workers.die_with_parent`, as under the local pool), so no orphan keeps writing into a
+  run directory a relaunch resumes.
 
 Ray is imported at the top: the runner imports this module only for ``--launcher ray``, after
 :func:`cluster.require_ray` has checked that Ray is there.
@@ -22,7 +23,6 @@ Ray is imported at the top: the runner imports this module only for ``--launcher
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import functools
 import hashlib
@@ -30,7 +30,6 @@ import json
 import os
 import platform
 import shutil
-import signal
 import subprocess
 import tempfile
 import time
@@ -54,6 +53,7 @@ from mjx_vcf.experiments.grid.workers import (
     worker_env,
     worker_outcome,
 )
+from mjx_vcf.host import runlock
 from mjx_vcf.host.runlog import TB_DIR, atomic_path, format_seconds, write_json_atomic
 
 TOKEN_FILE = ".grid_storage_token"
@@ -63,7 +63,6 @@ CANCEL_GRACE_S = 30.0
 """How long cancelled tasks get to stop their workers before they are killed outright."""
 PROBE_TIMEOUT_S = 60.0
 """Bound on the start-up check of which nodes see the results folder."""
-_PR_SET_PDEATHSIG = 1
 
 
 @dataclasses.dataclass
@@ -76,20 +75,13 @@ class UnitRun:
     t0: float = 0.0
     retries_why: list[str] = dataclasses.field(default_factory=list)
     """Why each retry was needed (the error of the attempt before it)."""
+    before: list[int] = dataclasses.field(default_factory=list)
+    """Each cell's grid_runs.json records when this attempt was submitted."""
     outcomes: list[str] = dataclasses.field(default_factory=list)
     """One per cell once the unit is over (as in its grid_runs.json)."""
 
 
 # -- on the node ------------------------------------------------------------------------------------
-
-
-def _die_with_parent() -> None:
-    """In the worker, before it execs: the kernel kills it when the Ray worker that started it dies
-    (SIGKILLed, its node lost), so that a retry never races an orphan for the run directory."""
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
-    except (OSError, AttributeError):  # not Linux: the cancel path still stops it
-        pass
 
 
 def _node_info(storage: str) -> dict[str, Any]:
@@ -140,6 +132,8 @@ def collect_run_files(root: str, unit: Sequence[Cell]) -> dict[str, bytes]:
             rel = os.path.relpath(base, cell_dir)
             if rel == ".":
                 dirs[:] = [d for d in dirs if d == TB_DIR]
+                # The lock is the results folder's own: replacing its file would break a holder's flock.
+                names = [n for n in names if n != runlock.LOCK_FILE]
             for name in names:
                 with open(os.path.join(base, name), "rb") as f:
                     files[os.path.normpath(os.path.join(c.dir, rel, name))] = f.read()
@@ -152,9 +146,7 @@ def _run_worker(cmd: Sequence[str], log_path: str, gpu_fraction: float) -> int:
     os.makedirs(os.path.dirname(log_path), exist_ok=True)
     env = worker_env(os.environ, gpu_fraction)
     with open(log_path, "a") as log:
-        proc = subprocess.Popen(
-            list(cmd), stdout=log, stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent
-        )
+        proc = subprocess.Popen(list(cmd), stdout=log, stderr=subprocess.STDOUT, env=env)
         try:
             while True:  # short waits: Ray's cancellation is raised between Python bytecodes
                 try:
@@ -348,6 +340,8 @@ def _print_startup(out_dir: str, token: str, settings: RaySettings, gpus: float)
 
 def _submit(live: dict[Any, UnitRun], task: Any, args: tuple[Any, ...], run: UnitRun) -> None:
     """Start (or start again) ``run``'s unit as a task."""
+    out_dir = args[2]
+    run.before = [len(read_runs(os.path.join(out_dir, c.dir))) for c in run.unit]
     run.attempts += 1
     run.started, run.t0 = None, time.time()
     live[task.remote(run.unit, *args)] = run
@@ -441,7 +435,10 @@ def _finish_unit(run: UnitRun, msg: Mapping[str, Any], out_dir: str) -> None:
     outcome read back as the local pool reads it."""
     if msg["files"]:
         write_returned_files(out_dir, run.unit, msg["files"], msg["work"])
-    run.outcomes = [worker_outcome(os.path.join(out_dir, c.dir), msg["returncode"]) for c in run.unit]
+    run.outcomes = [
+        worker_outcome(read_runs(os.path.join(out_dir, c.dir))[n:], msg["returncode"])
+        for c, n in zip(run.unit, run.before, strict=True)
+    ]
     host = run.started["host"] if run.started else "?"
     for c, outcome in zip(run.unit, run.outcomes, strict=True):
         print(
