@@ -49,7 +49,8 @@ FIG1_CELLS = 24
 def _grid_wall(spec: str, out: str, launcher_args: list[str]) -> dict:
     cmd = [sys.executable, "-m", "mjx_vcf.cli", "grid", spec, "--out", out, "--no-report", "--quiet"]
     t0 = time.perf_counter()
-    proc = subprocess.run([*cmd, *launcher_args], capture_output=True, text=True, cwd=ROOT)
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    proc = subprocess.run([*cmd, *launcher_args], capture_output=True, text=True, cwd=ROOT, env=env)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(
@@ -75,10 +76,11 @@ def launch_s_per_unit(run: dict, jobs: int) -> float:
 def _ray_start_stop_s(cpus: int) -> float:
     code = (
         "import time, ray\nt = time.perf_counter()\n"
-        f"ray.init(num_cpus={cpus}, include_dashboard=False, log_to_driver=False)\nray.shutdown()\n"
+        f"ray.init(num_cpus={cpus}, include_dashboard=False, log_to_driver=False, _node_ip_address='127.0.0.1')\nray.shutdown()\n"
         "print(time.perf_counter() - t)"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
     return float(out.stdout.strip().splitlines()[-1])
 
 

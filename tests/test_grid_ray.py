@@ -25,6 +25,9 @@ from collections.abc import Iterator
 import pytest
 import yaml
 
+# Ray's usage statistics would be reported over the network: off in every Ray process the tests start.
+os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+
 from mjx_vcf.cli import main
 from mjx_vcf.host import runlock
 from tests.test_grid import TINY

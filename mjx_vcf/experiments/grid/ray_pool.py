@@ -232,8 +232,11 @@ def _connect(address: str | None) -> bool:
     shuts it down at the end."""
     if ray.is_initialized():  # the caller's own ray.init()
         return False
+    # A cluster started here (no --address) serves this process alone, so it listens on the
+    # loopback interface only; a lab cluster is started with `ray start --head` (docs/cluster.md).
+    local = {"_node_ip_address": "127.0.0.1"} if address is None else {}
     try:
-        ray.init(address=address, log_to_driver=False)
+        ray.init(address=address, log_to_driver=False, **local)
     except (ConnectionError, RuntimeError, ValueError) as e:
         raise UserError(f"cannot reach the Ray cluster at {address}: {e}") from None
     return True
