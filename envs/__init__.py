@@ -1,7 +1,8 @@
 """Fetch Reach/Push/PickAndPlace/Slide as functional, vmappable JAX environments.
 
 ``envs.make("FetchPush", backend="mjx")`` returns a :class:`envs.base.FetchEnv`; ``envs.names()``
-lists the registry.
+lists the registry. ``envs.make("ToyReach")`` returns the toy goal env of :mod:`envs.toy` (FetchReach's
+API and shapes on a point mass, for fast tests).
 
 Importing the package imports no JAX or MuJoCo: the task registry (:mod:`envs.tasks`) is plain
 data that configs and the CLI read before anything heavy is loaded, so the env classes
@@ -24,7 +25,7 @@ try:  # mjx_vcf/Fetch*-v4 ids; gymnasium is optional for the functional envs (GP
 except ModuleNotFoundError as e:
     if e.name != "gymnasium":
         raise
-from envs.tasks import TASKS
+from envs.tasks import REGISTRY, TASKS, TOY_TASKS
 
 use_cpu_defaults()  # before JAX's CPU backend starts (envs/xla_cpu.py says why)
 
@@ -41,20 +42,22 @@ def __getattr__(name: str) -> Any:
 
 
 def names() -> list[str]:
-    """Registered task names."""
+    """The Fetch task names (the gymnasium ids' tasks); the toy envs are ``envs.tasks.TOY_TASKS``."""
     return list(TASKS)
 
 
 def make(name: str, **config) -> Any:
-    """Build a registered Fetch env (an :class:`envs.base.FetchEnv`); ``config`` fields are those
-    of :class:`envs.base.EnvConfig`.
+    """Build a registered env: a Fetch task (an :class:`envs.base.FetchEnv`; ``config`` fields are
+    those of :class:`envs.base.EnvConfig`) or a toy env (:func:`envs.toy.make`, which ignores them).
 
     Accepts the gymnasium ids too (``"FetchPush-v4"``).
     """
     if name.endswith("-v4"):
         name = name[: -len("-v4")]
-    if name not in TASKS:
-        raise ValueError(f"unknown Fetch env {name!r}; valid: {', '.join(TASKS)}")
+    if name not in REGISTRY:
+        raise ValueError(f"unknown env {name!r}; valid: {', '.join(REGISTRY)}")
+    if name in TOY_TASKS:
+        return importlib.import_module("envs.toy").make(name, **config)
     base = importlib.import_module("envs.base")
     return base.FetchEnv(base.EnvConfig(task=name, **config))
 

@@ -30,7 +30,9 @@ class State:
 
     physics: Any
     """Backend physics: ``mjx.Data`` (mjx) or the bits of the C state vector (mujoco)."""
-    sensors: Sensors
+    sensors: Sensors | tuple[()]
+    """The backend's raw readings (:class:`envs.physics.Sensors`); ``()`` for the toy env, whose
+    observation is its physics."""
     obs: dict[str, jax.Array]
     """``observation`` [25] (10 for Reach), ``achieved_goal`` [3], ``desired_goal`` [3]."""
     reward: jax.Array
@@ -59,6 +61,16 @@ def mat2euler(mat: jax.Array) -> jax.Array:
 
 def goal_distance(goal_a: jax.Array, goal_b: jax.Array) -> jax.Array:
     return jnp.linalg.norm(goal_a - goal_b, axis=-1)
+
+
+def sparse_reward(achieved_goal: jax.Array, desired_goal: jax.Array, threshold: float) -> jax.Array:
+    """The goal envs' reward -(d > threshold) in {-1, 0}; broadcasts over leading axes."""
+    return -(goal_distance(achieved_goal, desired_goal) > threshold).astype(jnp.float32)
+
+
+def goal_reached(achieved_goal: jax.Array, desired_goal: jax.Array, threshold: float) -> jax.Array:
+    """gymnasium's ``is_success``, d < threshold, as float32; broadcasts over leading axes."""
+    return (goal_distance(achieved_goal, desired_goal) < threshold).astype(jnp.float32)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,12 +181,10 @@ class FetchEnv:
 
     def compute_reward(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array:
         """Sparse reward -(d > threshold) in {-1, 0}; broadcasts over leading axes."""
-        d = goal_distance(achieved_goal, desired_goal)
-        return -(d > self.task.distance_threshold).astype(jnp.float32)
+        return sparse_reward(achieved_goal, desired_goal, self.task.distance_threshold)
 
     def is_success(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array:
-        d = goal_distance(achieved_goal, desired_goal)
-        return (d < self.task.distance_threshold).astype(jnp.float32)
+        return goal_reached(achieved_goal, desired_goal, self.task.distance_threshold)
 
     # -- observation ----------------------------------------------------------------------------
     def observe(self, sensors: Sensors, goal: jax.Array) -> dict[str, jax.Array]:

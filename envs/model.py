@@ -8,7 +8,7 @@ Two collision models:
 * ``"original"``: the package's XML unchanged (exactly what gymnasium's ``Fetch*-v4`` simulate).
   C MuJoCo only: MJX cannot load its collision meshes with non-zero margins, and trimmed to margin
   0 it takes ~10 minutes to compile.
-* ``"trimmed"``: what both backends simulate by default. Every edit and the reason for it:
+* ``"trimmed"``: what every backend simulates by default. Every edit and the reason for it:
 
   1. Robot link meshes become visual-only (``contype = conaffinity = 0``, margin 0). In
      gymnasium's Fetch the contacts that actually occur are floor-base, table-object,

@@ -2,24 +2,29 @@
 Warp implementation (``warp``, NVIDIA Warp kernels called from the same jitted program) and C
 MuJoCo (``mujoco``, a host callback).
 
-All implement the same three operations, so obs, reward, goal sampling and reset logic live once
-in :mod:`envs.base`:
+All implement the six operations of :class:`Physics`, so obs, reward, goal sampling and reset
+logic live once in :mod:`envs.base`:
 
 * ``reset(object_xy)`` — gymnasium's ``_reset_sim``: ``mj_resetData``, the env-setup snapshot's
   time/qpos/qvel, the object's xy, a forward pass;
 * ``step(physics, action)`` — ``_set_action`` + ``n_substeps`` ``mj_step`` + ``_step_callback``;
-* both return ``(physics, Sensors)``, where :class:`Sensors` are the raw quantities gymnasium's
+* ``snapshot(physics)`` / ``restore(snapshot)`` — a compact, storable fork point and the physics
+  (and sensors) continuing from it (the verifier's forks);
+* ``to_mjdata(physics)`` / ``from_mjdata(data)`` — the crossing to and from a C ``MjData``
+  (rendering, gymnasium parity);
+* ``reset``, ``step`` and ``restore`` return ``(physics, Sensors)``, where :class:`Sensors` are the raw quantities gymnasium's
   ``generate_mujoco_observations`` reads, taken from the data in the same (sometimes stale) state
   gymnasium reads them in: after ``mj_step`` the kinematics are those computed at the start of the
   last substep, and only the block-gripper callback refreshes them with a forward pass.
 
-Why two backends: on a 2-core CPU MJX costs ~12-20 ms per ``mj_step`` (the step is ~1,170 fused
-ops, overhead-bound), C MuJoCo ~18 us. MJX is for the GPU, C MuJoCo for CPU work and for parity
-against gymnasium: run on the ``original`` model it reproduces gymnasium's trajectories to the bit,
-because its physics state crosses into JAX as the raw bits of the float64 ``mjSTATE_INTEGRATION``
-vector (a uint32 array), never rounded to float32. Its host callbacks split the batch over a
-persistent pool of native threads (``EnvConfig.threads``), one MjData per chunk; MuJoCo releases the
-GIL inside ``mj_step``, so a batch steps on every core, with results independent of the split.
+Why a host backend beside the device ones: on a 2-core CPU MJX costs ~12-20 ms per ``mj_step`` (the
+step is ~1,170 fused ops, overhead-bound), C MuJoCo ~18 us. MJX is for the GPU, C MuJoCo for CPU
+work and for parity against gymnasium: run on the ``original`` model it reproduces gymnasium's
+trajectories to the bit, because its physics state crosses into JAX as the raw bits of the float64
+``mjSTATE_INTEGRATION`` vector (a uint32 array), never rounded to float32. Its host callbacks split
+the batch over a persistent pool of native threads (``EnvConfig.threads``), one MjData per chunk;
+MuJoCo releases the GIL inside ``mj_step``, so a batch steps on every core, with results independent
+of the split.
 """
 
 from __future__ import annotations

@@ -141,3 +141,25 @@ FETCH_SLIDE = TaskSpec(
 )
 
 TASKS: dict[str, TaskSpec] = {t.name: t for t in (FETCH_REACH, FETCH_PUSH, FETCH_PICK_AND_PLACE, FETCH_SLIDE)}
+
+TOY_REACH = TaskSpec(
+    name="ToyReach",
+    xml_file="",
+    has_object=False,
+    block_gripper=True,
+    gripper_extra_height=0.0,
+    target_in_the_air=True,
+    target_offset=(0.0, 0.0, 0.0),
+    obj_range=0.0,
+    target_range=0.15,
+    distance_threshold=0.05,
+    initial_qpos={},
+)
+"""ToyReach (:mod:`envs.toy`): FetchReach's shapes, goal range, threshold and horizon on a point
+mass; no model file."""
+
+TOY_TASKS: dict[str, TaskSpec] = {TOY_REACH.name: TOY_REACH}
+"""The toy goal envs: fast stand-ins for program, trainer and grid tests, never gymnasium ids."""
+
+REGISTRY: dict[str, TaskSpec] = {**TASKS, **TOY_TASKS}
+"""Every env ``envs.make`` and a TrainConfig's ``env`` accept: the Fetch tasks and the toy envs."""

@@ -1,4 +1,4 @@
-"""``mjx-vcf`` command line: train, eval, rollout (and the benchmark/grid commands as they land).
+"""``mjx-vcf`` command line: demo, train, eval, rollout, grid, report and vlm probe.
 
 User errors (bad flags, unknown names, invalid values, missing run directories, a run directory
 another live process is writing, a checkpoint of another config) print one line

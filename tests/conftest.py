@@ -52,7 +52,7 @@ def pytest_xdist_auto_num_workers(config) -> int:
     return max(1, min(len(os.sched_getaffinity(0)), 4))
 
 
-SPREAD_MODULES = frozenset({"tests/test_envs.py"})
+SPREAD_MODULES = frozenset({"tests/envs/test_envs.py"})
 """Files whose tests xdist may spread over workers one by one: their fixtures are cheap to build
 twice, and their tests are long (one MJX compile per task), so keeping them on one worker would
 leave the other idle at the end."""

@@ -11,7 +11,7 @@ grid cell's hash leaves out are read from here, not listed by the modules that u
 
 Every config reports its problems the same way: ``problems()`` returns one string per problem, and
 ``TrainConfig.problems()`` gathers its own, those of every nested config and the checks across
-them (the episode horizon comes from the task registry, :data:`envs.tasks.TASKS`). The sub-configs
+them (the episode horizon comes from the task registry, :data:`envs.tasks.REGISTRY`). The sub-configs
 that refuse to be built invalid (sampler, HER, counterfactual, verifier, VLM) raise the same
 strings from ``__post_init__``. This module and the sub-config modules it imports import no JAX,
 so the CLI can parse, check and reject a config without it.
@@ -26,7 +26,7 @@ from collections.abc import Callable
 from typing import Any
 
 from envs import backends
-from envs.tasks import TASKS
+from envs.tasks import REGISTRY
 from mjx_vcf.config.counterfactual import LOCALIZERS, CFConfig
 from mjx_vcf.config.fields import field
 from mjx_vcf.config.her import HERConfig
@@ -147,7 +147,8 @@ class TrainConfig:
     collision: str = "trimmed"
     """Collision model: 'trimmed' (every backend) or 'original' (mujoco backend only)."""
     solver_iterations: int | None = None
-    """Override of the Fetch XML's Newton iterations (100); see BENCHMARKS.md for the cost in parity."""
+    """Override of the Fetch XML's Newton iterations (100); docs/PARITY.md, "Solver settings", gives
+    the cost in parity."""
     ls_iterations: int | None = None
     """Override of the Fetch XML's line-search iterations (50)."""
     threads: int | None = field(None, resume_may_change=True, unhashed=True)
@@ -226,8 +227,8 @@ class TrainConfig:
         """Every invalid value of the run: numbers no field can mean, each field's own checks,
         every nested config's ``problems()`` and the checks across fields."""
         problems = numeric_problems(self)
-        if self.env not in TASKS:
-            problems.append(f"env {self.env!r} unknown; valid: {', '.join(TASKS)}")
+        if self.env not in REGISTRY:
+            problems.append(f"env {self.env!r} unknown; valid: {', '.join(REGISTRY)}")
         if self.method not in METHODS:
             problems.append(f"method {self.method!r} unknown; valid: {', '.join(METHODS)}")
         problems += _backend_problems(self.backend, self.collision)
@@ -270,7 +271,7 @@ class TrainConfig:
                 f"devices must be None (one device), 0 (all) or a device count, got {self.devices}"
             )
         # The episode horizon is the task's: with an unknown env (reported above) there is none.
-        horizon = self.horizon if self.env in TASKS else None
+        horizon = self.horizon if self.env in REGISTRY else None
         if horizon is not None and self.replay_capacity < horizon * self.num_envs:
             problems.append(
                 f"replay_capacity {self.replay_capacity} cannot hold one round of {self.num_envs} episodes ({horizon * self.num_envs} transitions)"
@@ -316,7 +317,7 @@ class TrainConfig:
     def horizon(self) -> int:
         """Env steps per episode: the task registry's ``max_episode_steps`` of ``env`` (a
         KeyError for an unknown env, which :meth:`problems` reports)."""
-        return TASKS[self.env].max_episode_steps
+        return REGISTRY[self.env].max_episode_steps
 
     @property
     def needs_vlm(self) -> bool:

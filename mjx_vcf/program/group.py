@@ -387,7 +387,7 @@ class Group:
         replay = sampling.on_insert(replay, slots, c.sampler)
         obs_stats = normalizer.update(s.obs_stats, jnp.clip(b.obs, -c.obs_clip, c.obs_clip))
         goal_stats = normalizer.update(normalizer.update(s.goal_stats, b.desired_goal), b.achieved_goal)
-        metrics: dict[str, jax.Array] = {}
+        metrics: dict[str, Any] = {}  # arrays, and the host VLM channel's VLMOut
         failed = success < 0.5
         if c.localizer == "geometric" or c.cf.on_device:
             t_fail, score = counterfactual.localise(c.env, b)

@@ -1,4 +1,4 @@
-"""The env API on both backends: jit + vmap for all four tasks, reset/step semantics, rendering."""
+"""The env API on the mjx and mujoco backends (warp: test_warp.py): jit + vmap for all four tasks, reset/step semantics, rendering."""
 
 from __future__ import annotations
 
@@ -91,7 +91,7 @@ def test_action_is_clipped(make_env):
 
 def test_registry_and_errors():
     assert envs.names() == TASKS
-    with pytest.raises(ValueError, match="unknown Fetch env"):
+    with pytest.raises(ValueError, match="unknown env .FetchDance."):
         envs.make("FetchDance")
     with pytest.raises(ValueError, match="do not run in MJX"):
         envs.make("FetchPush", backend="mjx", collision="original")

@@ -8,7 +8,7 @@ import os
 
 import pytest
 
-from tests.test_train import tiny_config
+from tests.runs import tiny_config
 
 
 def _last_train_record(run_dir: str) -> dict:

@@ -2,7 +2,7 @@
 
 The multi-device checks run in a subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=4``
 (the flag must be set before JAX starts, and this test session's JAX already has one device). The
-same file is the subprocess's script: ``python tests/test_distributed.py CHECK OUT_DIR`` prints one
+same file is the subprocess's script: ``python tests/program/test_distributed.py CHECK OUT_DIR`` prints one
 JSON line that the tests compare.
 
 What "equal" means (docs/distributed.md): the sharded verifier equals the single-device one bitwise;
@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
+ROOT = os.path.dirname(os.path.dirname(HERE))
 N_DEVICES = 4
 # Learner metrics: same to ~1e-6 relative (last-bit rounding, compounded over a few hundred updates).
 RTOL, ATOL = 1e-4, 1e-5
@@ -164,8 +164,8 @@ def _train_check(out_dir: str) -> dict[str, Any]:
     from mjx_vcf.host import checkpoint
     from mjx_vcf.host.trainer import Trainer
 
-    sys.path.insert(0, HERE)
-    from test_train import tiny_config
+    sys.path.insert(0, ROOT)
+    from tests.runs import tiny_config
 
     base = tiny_config("", seeds=(1, 2, 3), total_steps=400)
     runs = {

@@ -9,13 +9,13 @@ import pytest
 
 from mjx_vcf.config.train import TrainConfig
 from tests.reliability.harness import FAST_COMPILE, Launch, write_run_config
-from tests.test_train import tiny_config
+from tests.runs import FETCH_ENV, tiny_config
 
 
 def rel_config(run_dir: str | Path, **overrides) -> TrainConfig:
     """The trainer tests' tiny CPU run (FetchReach, mujoco, 2 envs, 2 seeds, 32x32 nets), with one
     evaluation per episode round (100 env steps) and a checkpoint every two."""
-    base = {"total_steps": 800, "eval_every": 100, "checkpoint_every": 200}
+    base = {"env": FETCH_ENV, "total_steps": 800, "eval_every": 100, "checkpoint_every": 200}
     return tiny_config(str(run_dir), **{**base, **overrides})
 
 

@@ -140,7 +140,12 @@ def test_probe_stops_at_the_first_fatal_answer(server, key, tmp_path, capsys) ->
 def _vlm_config(run_dir: Path, url: str, total_steps: int = 300) -> TrainConfig:
     # The call gate waits for 20 finished episodes (GateConfig.min_episodes): 1000 env steps here.
     base = tiny_config(
-        str(run_dir), seeds=(1,), total_steps=total_steps, eval_every=total_steps // 2, eval_episodes=2
+        str(run_dir),
+        env="FetchReach",
+        seeds=(1,),
+        total_steps=total_steps,
+        eval_every=total_steps // 2,
+        eval_episodes=2,
     )
     overrides = {
         "vlm.provider": "anthropic",

@@ -16,7 +16,7 @@ from typing import Any
 import yaml
 
 from envs import backends
-from envs.tasks import TASKS
+from envs.tasks import REGISTRY
 from mjx_vcf.config.train import METHODS
 from mjx_vcf.errors import ConfigError, UserError, raise_problems
 
@@ -162,9 +162,9 @@ def spec_from_dict(
     stem = os.path.splitext(os.path.basename(source))[0] if source else "grid"
     envs = checked(_str_list, data.get("envs"), "envs", fallback=None)
     methods = checked(_str_list, data.get("methods"), "methods", fallback=None)
-    bad_envs = [e for e in envs or () if e not in TASKS]
+    bad_envs = [e for e in envs or () if e not in REGISTRY]
     if bad_envs:
-        problems.append(f"envs: unknown {', '.join(bad_envs)}; valid: {', '.join(TASKS)}")
+        problems.append(f"envs: unknown {', '.join(bad_envs)}; valid: {', '.join(REGISTRY)}")
     bad_methods = [m for m in methods or () if m not in METHODS]
     if bad_methods:
         problems.append(f"methods: unknown {', '.join(bad_methods)}; valid: {', '.join(METHODS)}")
