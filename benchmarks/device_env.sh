@@ -1,5 +1,5 @@
 # Source at the start of every run on a GPU host (after `bash benchmarks/device_prep.sh` on a machine
-# with PyPI, and with its `.whl` and `.devpkgs` copied to the host beside the checkout): installs the
+# with PyPI, in a copy of the checkout that holds its `.whl` and `.devpkgs` folders): installs the
 # copied wheels once per host, sets the paths and a persistent compilation cache that lasts as
 # long as the host keeps its /tmp.
 if [ ! -f /tmp/site/.installed ]; then

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Prepare what a bare GPU host needs beside its image (jax, flax, optax, chex,
 # orbax are there; mujoco, mujoco-mjx, trimesh, flashbax (replay_bench.py's comparison) and the
-# Fetch assets are not). Run here, in the repo root; the folders are git-ignored
-# (.git/info/exclude); copy them to the GPU host with the checkout.
+# Fetch assets are not). Run in the repo root of a checkout; the folders are git-ignored
+# (.git/info/exclude); copy them to the GPU host with the checkout's files
+# (benchmarks/README.md, "Running the GPU measurements on a remote GPU host").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 grep -qx '/.whl/' .git/info/exclude || echo '/.whl/' >> .git/info/exclude

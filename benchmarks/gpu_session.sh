@@ -2,8 +2,9 @@
 # One run on a GPU host = a queue of jobs under one time budget, so a run that finishes its main job
 # early spends the rest on the next owed measurement instead of idling.
 #   with PyPI: bash benchmarks/device_prep.sh
-#   GPU host:  with .whl, .devpkgs, .devruns copied beside the checkout and OUT set,
-#              `BUDGET=570 bash benchmarks/gpu_session.sh push,verifier,replay`
+#   GPU host:  in a copy of the checkout with its .whl, .devpkgs, .devruns (and .devcache) folders,
+#              and OUT set: `BUDGET=570 bash benchmarks/gpu_session.sh push,verifier,replay`
+# (benchmarks/README.md, "Running the GPU measurements on a remote GPU host", has the steps.)
 # (GRID_ONLY=env=FetchPush,env=FetchSlide limits the `grid` part to those cells; GRID_JOBS its workers;
 # GRID_MIN / GRID_MAX its seconds. On the same host a repeated `grid` resumes from /tmp/runs' checkpoints.)
 # A job starts only if at least its minimum time is left, and is cut at the time left. Results land
@@ -32,28 +33,28 @@ job() { # name min_s max_s command...
 n=${PUSH_N:-512}
 for part in ${1//,/ }; do
   case "$part" in
-    push)  # issue 3: FetchPush SAC+HER to 500k steps/seed, 3 seeds vmapped; one round per
+    push)  # FetchPush SAC+HER to 500k steps/seed, 3 seeds vmapped; one round per
       # evaluation, so the log separates compile, the warm-up round (physics + acting) and learning
       job push 300 555 python3 -m mjx_vcf train --env FetchPush --method her --steps 500000 --num-envs "$n" \
         --seeds 42,123,999 --out "/tmp/runs/push_her_n$n" --set tensorboard=false --set progress=false \
         --set eval_every=$((n * 50)) --set checkpoint_every=1000000000 ;;
-    verifier)  # issue 6: batched verifier vs the serial C-MuJoCo baseline (Fetch's Newton 100/50)
+    verifier)  # batched verifier vs the serial C-MuJoCo baseline (Fetch's Newton 100/50)
       job verifier 150 240 python3 benchmarks/verifier_bench.py --backend mjx --totals 16,1024,16384 --out "$OUT" ;;
-    verifier16k)  # issue 6: the 16,384-candidate point at Fetch's 100/50, one timed call (the 3-call
+    verifier16k)  # the 16,384-candidate point at Fetch's 100/50, one timed call (the 3-call
       # default did not fit the 240 s job beside the smaller points on the H200)
       job verifier16k 150 240 python3 benchmarks/verifier_bench.py --backend mjx --totals 16384 --repeats 1 \
         --out "$OUT/v16k" ;;
-    verifier10)  # issue 6: the same under the solver cap 10/10 (PARITY.md, "Solver settings")
+    verifier10)  # the same under the solver cap 10/10 (docs/PARITY.md, "Solver settings")
       job verifier10 150 240 python3 benchmarks/verifier_bench.py --backend mjx --totals 1024,16384 --repeats 1 \
         --solver-iterations 10 --ls-iterations 10 --out "$OUT/solver10" ;;
-    push10)  # issue 3: the Push run under the solver cap 10/10 (only once `sweep` showed MJX parity)
+    push10)  # the Push run under the solver cap 10/10 (only once `sweep` showed MJX parity)
       job push10 300 555 python3 -m mjx_vcf train --env FetchPush --method her --steps 500000 --num-envs "$n" \
         --seeds 42,123,999 --out "/tmp/runs/push_her_n${n}_solver10" --set tensorboard=false --set progress=false \
         --set eval_every=$((n * 50)) --set checkpoint_every=1000000000 --set solver_iterations=10 \
         --set ls_iterations=10 ;;
-    replay)  # issue 4: sum-tree PER vs flashbax, and its share of a training step (3 seeds vmapped)
+    replay)  # sum-tree PER vs flashbax, and its share of a training step (3 seeds vmapped)
       job replay 100 250 python3 benchmarks/replay_bench.py --out "$OUT" --seeds 3 ;;
-    grid)  # issue 7: every non-VLM cell as three packs (one Program per env), one worker each;
+    grid)  # every non-VLM cell as three packs (one Program per env), one worker each;
       # 24 single-cell workers spent the whole call compiling (results/h100_2026-12-14/grid_jobs24_attempt.md)
       # --time-limit: the packs checkpoint at their last round boundary that fits and exit before
       # the job's timeout would kill them mid-chunk (a repeated call resumes from there).
@@ -71,11 +72,11 @@ for part in ${1//,/ }; do
     packbench)  # what packing buys on the GPU: three methods alone vs packed (compile + round times)
       job packbench 200 400 python3 benchmarks/pack_bench.py --env FetchPush --methods her,per,oracle-cf \
         --num-envs 64 --backend mjx --rounds 2 --out "$OUT" ;;
-    sweep)  # issue 2: solver settings' throughput and contact parity at the training batch
-      # (closed loop too: open-loop replays through contact diverge at 10/10 in MJX on CPU, PARITY.md)
+    sweep)  # solver settings' throughput and contact parity at the training batch
+      # (closed loop too: open-loop replays through contact diverge at 10/10 in MJX on CPU, docs/PARITY.md)
       job sweep 150 300 python3 benchmarks/env_bench.py --tasks FetchPush --backend mjx --batches 1536 --steps 10 \
         --solver-sweep 100/50,10/10,4/8 --sweep-batch 1536 --sweep-tasks FetchPush --sweep-closed-loop --out "$OUT" ;;
-    trainbench)  # issue 3: physics vs learner per vector step at two env counts
+    trainbench)  # physics vs learner per vector step at two env counts
       job trainbench 150 240 python3 benchmarks/train_bench.py --env FetchPush --num-envs 128,512 --rounds 2 \
         --backend mjx --out "$OUT" ;;
     mjxenv)  # MJX-JAX env throughput, the baseline beside warpenv on the same machine

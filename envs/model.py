@@ -24,7 +24,7 @@ Two collision models:
      colliding geom (massless, so the body's inertia is the cylinder's). MJX has no margin for
      box-mesh pairs, so in Slide the finger boxes' 0.001 m margin is set to 0.
 
-  PARITY.md reports what each edit costs in trajectory error against the original model.
+  docs/PARITY.md reports what each edit costs in trajectory error against the original model.
 """
 
 from __future__ import annotations
@@ -111,7 +111,7 @@ def build_spec(task: TaskSpec, collision: CollisionModel) -> mujoco.MjSpec:
     base_verts = _mesh_body_frame_vertices(original, base_gid)
     lo, hi = base_verts.min(axis=0), base_verts.max(axis=0)
     # Read before the loop below zeroes the mesh margins: the box keeps the mesh's 1 mm margin,
-    # without which it only touches the floor once the base has sunk into it (PARITY.md).
+    # without which it only touches the floor once the base has sunk into it (docs/PARITY.md).
     base_margin = float(original.geom_margin[base_gid])
 
     base_geom = None
@@ -279,7 +279,7 @@ def zero_contact_margins(spec: mujoco.MjSpec) -> None:
     implement no margin, and ``put_model`` refuses a model that has one there).
 
     In the trimmed Fetch models the only non-zero margins are the finger boxes' and the base
-    box's 1 mm; PARITY.md ("MuJoCo Warp") reports what zeroing them costs against C MuJoCo.
+    box's 1 mm; docs/PARITY.md ("MuJoCo Warp") reports what zeroing them costs against C MuJoCo.
     Disabling multi-CCD and native CCD instead would change every box-box contact's algorithm,
     a larger departure than a 1 mm detection margin.
     """

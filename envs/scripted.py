@@ -17,7 +17,7 @@ Controllers only read what the policy could see (the observation dict; layout of
 ``a = (target - grip_pos) / 0.05`` gymnasium puts the mocap exactly where the gripper body would
 be with the site on target, so every controller is "move the site towards a target point, capped
 at a per-step distance". Every constant below was tuned on FetchPush/PickAndPlace/Slide rollouts in
-the ``mujoco`` backend; PARITY.md reports the resulting success rates in gymnasium and in our env.
+the ``mujoco`` backend; docs/PARITY.md reports the resulting success rates in gymnasium and in our env.
 """
 
 from __future__ import annotations
@@ -343,7 +343,7 @@ def _slide_step(p: SlideParams, obs: Obs, carry: Carry) -> tuple[jax.Array, Carr
     backs off at whichever is closer to the goal. If the puck stops short and time remains, the
     machine starts over. The achievable accuracy is limited by those speed steps (~0.01 m per
     env step each, i.e. landing distances ~10-20 cm apart) and by the arm's top speed, which
-    leaves the farthest goals out of reach; PARITY.md reports the success rate.
+    leaves the farthest goals out of reach; docs/PARITY.md reports the success rate.
     """
     v = parse_obs(obs)
     offset = v.goal[:2] - v.object_pos[:2]

@@ -1,4 +1,4 @@
-# Issue 6's learning comparison at the scale a 2-core CPU affords: oracle-CF (the verifier fed by
+# The counterfactual channel's learning comparison at the scale a 2-core CPU affords: oracle-CF (the verifier fed by
 # the privileged scripted controller from each fork) against plain SAC+HER on FetchPush and
 # FetchSlide, 3 seeds, 20k env steps per seed, C-MuJoCo backend, 16 envs per seed.
 #   mjx-vcf grid experiments/cpu_cf.yaml --out results/cpu_cf --jobs 2

@@ -1,4 +1,4 @@
-# Every cell of issue 7's grid that needs no VLM, 8 methods x
+# Every cell of the paper's grid that needs no VLM, 8 methods x
 # FetchPush / FetchPickAndPlace / FetchSlide x 3 seeds at 25.6k env steps per seed, as three packs
 # (`--pack --jobs 3`: one packed program per env holds its 8 methods, so each env's physics is
 # compiled once and stepped as one batch of 8 x 3 x 64 envs; 24 single-cell workers instead spent

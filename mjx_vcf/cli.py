@@ -491,7 +491,7 @@ def _storage_hint(args: argparse.Namespace) -> str:
 
 
 def _grid_commands(subparsers: Any) -> None:
-    """``mjx-vcf grid`` / ``mjx-vcf report`` (issue 7), from :mod:`mjx_vcf.experiments.cli`."""
+    """``mjx-vcf grid`` / ``mjx-vcf report``, from :mod:`mjx_vcf.experiments.cli`."""
     from mjx_vcf.experiments.cli import add
 
     add(subparsers)

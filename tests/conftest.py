@@ -58,10 +58,27 @@ twice, and their tests are long (one MJX compile per task), so keeping them on o
 leave the other idle at the end."""
 
 
+SLOW_MODULES = frozenset(
+    {
+        "tests/host/test_trainer.py",
+        "tests/host/test_trainer_fetch.py",
+        "tests/host/test_vlm_channel.py",
+        "tests/experiments/grid/test_grid.py",
+        "tests/program/test_distributed.py",
+    }
+)
+"""Files whose tests train whole runs or grids, in this process or in subprocesses: marked
+``slow``, with every MJX test (marked ``mjx``), so that ``pytest -m "not slow"`` is the inner loop
+(CONTRIBUTING.md). The full suite runs them all."""
+
+
 def pytest_collection_modifyitems(config, items) -> None:
-    """Every other file is one xdist group (``--dist loadgroup``): its module and session fixtures,
-    e.g. the trained runs the equality tests share, are built once, on one worker."""
+    """Every file but SPREAD_MODULES is one xdist group (``--dist loadgroup``): its module and
+    session fixtures, e.g. the trained runs the equality tests share, are built once, on one
+    worker. SLOW_MODULES' tests and MJX tests are marked slow."""
     for item in items:
         path = item.nodeid.split("::", 1)[0]
         if path not in SPREAD_MODULES:
             item.add_marker(pytest.mark.xdist_group(path))
+        if path in SLOW_MODULES or item.get_closest_marker("mjx") is not None:
+            item.add_marker(pytest.mark.slow)

@@ -1,147 +1,168 @@
-"""The docs speak of the project, and the commands they promise are the ones that run.
+"""The docs keep their promises: every command in the README's usage table parses, every relative
+link in the markdown files resolves, every module docs/architecture.md names exists, the README's
+test command is the one `.ci/run` runs, and the `cuda` extras follow jax's pin.
 
-Every tracked text file is grepped for words about how the work on this repository was organised
-(numbered work sessions, the tools that ran commands on a GPU host, machines lent for it): a
-reader of the project needs the machine and the date a figure was measured on, not that history.
-The README's test command is pinned to the one `.ci/run` runs, and the `cuda` extras to jax's pin,
-so neither pair can drift apart.
-"""
+Commands are parsed by the programs' own argparse parsers, stopped right after parsing: no JAX
+program runs, so a renamed flag or subcommand fails here in seconds."""
 
 from __future__ import annotations
 
+import argparse
+import importlib
 import os
 import re
+import shlex
 import shutil
 import subprocess
 import tomllib
+from collections.abc import Callable
 
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-THIS_FILE = os.path.relpath(os.path.abspath(__file__), ROOT)
-
-WORKPLACE_PATTERNS: tuple[tuple[str, str], ...] = (
-    # Numbered work sessions ("session 4's checkpoints", "sessions 5 and 6"): a figure is dated instead.
-    (r"\bsessions? \d", "a numbered work session"),
-    # A session as a period of work. pytest's own word ("scope='session'", "this test session") and
-    # the script name gpu_session.sh (a GPU session on any host) do not match.
-    (r"\b(first|second|third|next|this|that|previous|earlier|later|last) session\b", "a work session"),
-    # The task text a piece of work was started from.
-    (r"\bthe brief\b", "the task text"),
-    # Names of the workers that edited the repository.
-    (r"\bhelper-\d", "a worker's name"),
-    # The development machine is "a 2-core CPU", not a sandbox.
-    (r"\bsandbox", "the development machine as a sandbox"),
-    # The tool that ran commands on a GPU host, by name, and its "calls".
-    (r"`device`", "the GPU-host tool's name"),
-    (r"\bdevice (call|tool)s?\b", "a GPU-host tool call"),
-    # Machines lent for a while ("no multi-GPU machine was lent").
-    (r"\b(lent|lending)\b", "a lent machine"),
-    (r"\b(got|gets|get) no machine\b|\bno machine was\b", "a machine not lent"),
-    # The tool's arguments and states: its carry list, the folder its output lands in, its warm
-    # (still-held) machines and the time it counts.
-    (r"\bcarry(ing)?:? `?\[|with `carry`", "the GPU-host tool's carry list"),
-    (r"\bfiles_at\b", "the GPU-host tool's output folder"),
-    (r"\b(still-)?warm machine\b", "a machine the GPU-host tool keeps warm"),
-    (r"\bdevice time\b", "the GPU-host tool's time account"),
-    # Paths outside the repository (the development machine's shared folder).
-    (r"(\.\./|/work/)shared\b", "a path outside the repository"),
-)
 
 MACHINE_OUTPUT_DIRS = ("benchmarks/results/", "results/")
-MACHINE_OUTPUT_SUFFIXES = (".json", ".jsonl", ".csv", ".log")
-"""Files written by the benchmarks and the grid, not by hand; the .md and .txt notes beside them
-are prose and are scanned."""
+"""Folders of files written by the benchmarks and the grid; their RESULTS.md pages link their own
+figures, which are checked like any other link."""
 
 
-def _tracked_files() -> list[str]:
+def _read(path: str) -> str:
+    with open(os.path.join(ROOT, path), encoding="utf-8") as f:
+        return f.read()
+
+
+def _tracked(suffix: str) -> list[str]:
     if shutil.which("git") is None or not os.path.exists(os.path.join(ROOT, ".git")):
         pytest.skip("not a git checkout")
     out = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True).stdout
-    return [p for p in out.decode().split("\0") if p]
+    return [p for p in out.decode().split("\0") if p.endswith(suffix)]
 
 
-def _text(path: str) -> str | None:
-    """The file's text, or None for a binary file (a NUL byte, or not UTF-8)."""
-    with open(os.path.join(ROOT, path), "rb") as f:
-        data = f.read()
-    if b"\0" in data:
-        return None
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError:
-        return None
+def _section(text: str, title: str) -> str:
+    found = re.search(rf"^## {re.escape(title)}\n(.*?)(?=^## |\Z)", text, re.M | re.S)
+    assert found, f"no '## {title}' section"
+    return found.group(1)
 
 
-def _scanned(path: str) -> bool:
-    if path == THIS_FILE:  # it holds the patterns themselves
-        return False
-    return not (path.startswith(MACHINE_OUTPUT_DIRS) and path.endswith(MACHINE_OUTPUT_SUFFIXES))
+# -- the README's usage table ------------------------------------------------------------------------
 
 
-def workplace_hits(files: list[str]) -> list[str]:
-    """``file:line: what (the line)`` for every line of ``files`` that a pattern matches."""
-    compiled = [(re.compile(p, re.IGNORECASE), why) for p, why in WORKPLACE_PATTERNS]
-    hits = []
+def usage_commands() -> list[str]:
+    """The first code span of every row of README's usage table that runs the package."""
+    rows = [line for line in _section(_read("README.md"), "Usage").splitlines() if line.startswith("| `")]
+    commands = [re.match(r"\| `([^`]+)`", row).group(1) for row in rows]  # type: ignore[union-attr]
+    return [c for c in commands if c.startswith(("mjx-vcf ", "python -m mjx_vcf"))]
+
+
+class Parsed(Exception):
+    """Raised by the patched ``parse_args`` once a command line has parsed: nothing more runs."""
+
+
+def _entry_point(argv: list[str]) -> tuple[Callable[[list[str]], object], list[str]]:
+    """The function a command line calls, and its arguments: ``mjx-vcf ...`` is ``mjx_vcf.cli.main``
+    (``vlm probe`` hands its arguments to the probe's own parser), ``python -m M ...`` is ``M.main``."""
+    if argv[0] == "mjx-vcf":
+        if argv[1:3] == ["vlm", "probe"]:
+            return importlib.import_module("mjx_vcf.experiments.probe.vlm_probe").main, argv[3:]
+        return importlib.import_module("mjx_vcf.cli").main, argv[1:]
+    assert argv[:2] == ["python", "-m"], argv
+    module = "mjx_vcf.cli" if argv[2] == "mjx_vcf" else argv[2]
+    return importlib.import_module(module).main, argv[3:]
+
+
+def test_the_usage_table_runs_the_package() -> None:
+    commands = usage_commands()
+    assert len(commands) >= 8 and any(c.startswith("python -m mjx_vcf") for c in commands), commands
+
+
+@pytest.mark.parametrize("command", usage_commands())
+def test_every_usage_command_parses(command: str, monkeypatch) -> None:
+    original = argparse.ArgumentParser.parse_args
+
+    def parse_then_stop(self, args=None, namespace=None):
+        parsed = original(self, args, namespace)
+        if not getattr(parsed, "tool", None):  # `vlm`'s own line: its tool's parser is checked instead
+            raise Parsed(parsed)
+        return parsed
+
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args", parse_then_stop)
+    main, args = _entry_point(shlex.split(command))
+    with pytest.raises(Parsed):
+        main(args)
+
+
+# -- links --------------------------------------------------------------------------------------------
+
+LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
+"""A markdown link or image: ``[text](target)`` / ``![alt](target "title")``."""
+
+
+def relative_links(text: str) -> list[str]:
+    """Every link target of ``text`` that is a path (no scheme, not a bare anchor), code blocks and
+    code spans left out, anchors cut off."""
+    prose = re.sub(r"```.*?```", "", text, flags=re.S)
+    prose = re.sub(r"`[^`\n]*`", "", prose)
+    targets = [m.group(1) for m in LINK.finditer(prose)]
+    return [t.split("#", 1)[0] for t in targets if not re.match(r"[a-z][a-z0-9+.-]*:|#", t)]
+
+
+def test_the_link_finder_finds_what_it_is_for() -> None:
+    text = 'see [a](docs/a.md#x), ![f](fig.png "t"), [web](https://x.org), [top](#top), `[no](code.md)`'
+    assert relative_links(text) == ["docs/a.md", "fig.png"]
+
+
+def test_every_relative_link_resolves() -> None:
+    files = _tracked(".md")
+    assert "README.md" in files and "docs/architecture.md" in files
+    broken = []
     for path in files:
-        if not _scanned(path):
-            continue
-        text = _text(path)
-        if text is None:
-            continue
-        for number, line in enumerate(text.splitlines(), start=1):
-            for pattern, why in compiled:
-                if pattern.search(line):
-                    hits.append(f"{path}:{number}: {why}: {line.strip()[:160]}")
-    return hits
+        for target in relative_links(_read(path)):
+            resolved = os.path.normpath(os.path.join(os.path.dirname(path), target))
+            if not os.path.exists(os.path.join(ROOT, resolved)):
+                broken.append(f"{path}: {target}")
+    assert not broken, "links to nothing:\n" + "\n".join(broken)
 
 
-def test_no_workplace_words_in_tracked_files() -> None:
-    files = _tracked_files()
-    assert len(files) > 50
-    hits = workplace_hits(files)
-    assert not hits, "words about how the work was organised, not about the project:\n" + "\n".join(hits)
+# -- docs/architecture.md -----------------------------------------------------------------------------
 
 
-def test_every_pattern_catches_what_it_is_for() -> None:
-    """Each pattern matches its example, and pytest's own 'session' and the gpu_session names pass."""
-    examples = [
-        "measured in session 4",
-        "the next session runs it",
-        "as the brief says",
-        "helper-3 moved it",
-        "on the 2-core sandbox",
-        "one `device` call",
-        "a device call of 10 minutes",
-        "No multi-GPU machine was lent",
-        "sessions 5 and 6 got no machine",
-        'carry [".whl", ".devpkgs"]',
-        "tar -xf <files_at>/out.tar",
-        "on the still-warm machine",
-        "Device time: 1,747 s",
-        "see ../shared/paper.md",
+def architecture_paths() -> list[str]:
+    """Every repository path docs/architecture.md names in a code span (``mjx_vcf/program/group.py``,
+    ``envs/``), without the trailing ``::name`` of a function or class."""
+    spans = re.findall(r"`([^`\n]+)`", _read("docs/architecture.md"))
+    paths = [
+        s.split("::", 1)[0]
+        for s in spans
+        if re.fullmatch(r"(mjx_vcf|envs|tests|benchmarks)(/[\w.]+)*/?(::\w+)?", s)
     ]
-    compiled = [re.compile(p, re.IGNORECASE) for p, _ in WORKPLACE_PATTERNS]
-    for example in examples:
-        assert any(p.search(example) for p in compiled), example
-    for fine in (
-        '@pytest.fixture(scope="session")',
-        "compiled once per test session",
-        "bash benchmarks/gpu_session.sh grid",
-        "experiments/gpu_session.yaml",
-        "a silent change",
-        "the carry of a lax.scan",
-        "single-device run",
-    ):
-        assert not any(p.search(fine) for p in compiled), fine
+    return sorted(set(paths))
+
+
+def test_every_module_the_architecture_page_names_exists() -> None:
+    paths = architecture_paths()
+    assert len(paths) >= 30, paths
+    missing = [p for p in paths if not os.path.exists(os.path.join(ROOT, p))]
+    assert not missing, "docs/architecture.md names paths that do not exist:\n" + "\n".join(missing)
+
+
+def test_the_architecture_page_names_every_package() -> None:
+    """A new layer or subpackage gets its line on the map."""
+    named = set(architecture_paths())
+    packages = sorted(
+        os.path.relpath(d, ROOT) + "/"
+        for top in ("mjx_vcf", "envs")
+        for d, _, files in os.walk(os.path.join(ROOT, top))
+        if "__init__.py" in files and "__pycache__" not in d
+    )
+    unnamed = [p for p in packages if p not in named and p.rstrip("/") not in named]
+    assert not unnamed, f"packages docs/architecture.md does not name: {unnamed}"
+
+
+# -- pins -------------------------------------------------------------------------------------------
 
 
 def _readme_test_command() -> str:
-    with open(os.path.join(ROOT, "README.md")) as f:
-        readme = f.read()
-    section = re.search(r"^## Tests\n(.*?)(?=^## |\Z)", readme, re.M | re.S)
-    assert section, "README.md has no '## Tests' section"
-    block = re.search(r"```(?:bash)?\n(.*?)```", section.group(1), re.S)
+    block = re.search(r"```(?:bash)?\n(.*?)```", _section(_read("README.md"), "Tests"), re.S)
     assert block, "README.md's Tests section has no code block"
     lines = [s.strip() for s in block.group(1).splitlines() if s.strip() and not s.strip().startswith("#")]
     assert len(lines) == 1, f"README.md's test block should hold one command: {lines}"
@@ -149,8 +170,7 @@ def _readme_test_command() -> str:
 
 
 def _ci_last_command() -> str:
-    with open(os.path.join(ROOT, ".ci", "run")) as f:
-        lines = [s.strip() for s in f if s.strip() and not s.strip().startswith("#")]
+    lines = [s.strip() for s in _read(".ci/run").splitlines() if s.strip() and not s.strip().startswith("#")]
     return lines[-1]
 
 
@@ -169,3 +189,22 @@ def test_cuda_extras_follow_the_jax_pin() -> None:
     extras = project["optional-dependencies"]
     assert extras["cuda"] == [f"jax[cuda12]=={version}"]
     assert extras["cuda13"] == [f"jax[cuda13]=={version}"]
+
+
+# -- the code speaks of the project --------------------------------------------------------------
+
+
+TRACKER_NUMBER = re.compile(r"\bissues? #?\d+|[(]issue\b", re.IGNORECASE)
+"""A reference to a numbered tracker entry: the code and docs say what a thing does instead."""
+
+
+def test_no_tracker_numbers_in_code_docs_or_scripts() -> None:
+    files = [p for s in (".py", ".md", ".sh", ".yaml", ".toml") for p in _tracked(s)]
+    hits = [
+        f"{path}:{n}: {line.strip()[:120]}"
+        for path in files
+        if not path.startswith(MACHINE_OUTPUT_DIRS) or path.endswith(".md")
+        for n, line in enumerate(_read(path).splitlines(), start=1)
+        if TRACKER_NUMBER.search(line)
+    ]
+    assert not hits, "tracker numbers:\n" + "\n".join(hits)

@@ -106,7 +106,7 @@ def committed(tree: Any) -> Any:
 
 HOST_ONLY_FIELDS = fields_with_role(TrainConfig, "host_only")
 """TrainConfig fields that only the host loop reads (its schedule, logs and files), never the
-device program: runs that differ only in these lower to one program (tests/test_train.py checks
+device program: runs that differ only in these lower to one program (tests/host/test_trainer.py checks
 it), so one process may share a Program, and its compiled executables, between them."""
 
 SHARED_PROGRAMS = 8

@@ -1,5 +1,5 @@
 """The device-run shell scripts parse, and every ``gpu_session.sh`` part the docs tell people to run
-exists (a GPU call is too scarce to spend on a typo)."""
+exists (GPU time is too scarce to spend on a typo)."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ def test_documented_gpu_session_parts_exist():
         parts = set(re.findall(r"^\s{4}([a-z0-9]+)\)", f.read(), flags=re.M))
     assert {"push", "verifier", "replay", "grid", "sweep"} <= parts
     used = set()
-    for doc in ("README.md", os.path.join("benchmarks", "README.md")):
+    for doc in ("README.md", os.path.join("docs", "results.md"), os.path.join("benchmarks", "README.md")):
         with open(os.path.join(ROOT, doc)) as f:
             for match in re.findall(r"gpu_session\.sh ([a-z0-9,]+)", f.read()):
                 used.update(match.split(","))

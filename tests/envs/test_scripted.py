@@ -20,7 +20,7 @@ from envs.tasks import TASKS
 from mjx_vcf.experiments.parity import gym as parity_gym
 from mjx_vcf.experiments.parity import replay as parity_replay
 
-# Final-step success over 20 episodes of our mujoco-trimmed env (PARITY.md: Reach, Push and
+# Final-step success over 20 episodes of our mujoco-trimmed env (docs/PARITY.md: Reach, Push and
 # PickAndPlace ~100%, Slide ~35-45% over 100 episodes).
 THRESHOLDS = {"FetchReach": 1.0, "FetchPush": 0.9, "FetchPickAndPlace": 0.9, "FetchSlide": 0.15}
 

@@ -17,8 +17,6 @@ from tests.runs import eval_rows as _eval_rows
 from tests.runs import tiny_config, tiny_method_config
 from tests.runs import train_rows as _train_rows
 
-pytestmark = pytest.mark.slow
-
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):

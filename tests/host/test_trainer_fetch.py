@@ -14,8 +14,6 @@ from tests.runs import cf_rows as _cf_rows
 from tests.runs import eval_rows as _eval_rows
 from tests.runs import train_rows as _train_rows
 
-pytestmark = pytest.mark.slow
-
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):

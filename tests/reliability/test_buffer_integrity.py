@@ -1,6 +1,6 @@
 """Long-run integrity of the trainer's replay ring and prioritised sampler together.
 
-``tests/replay/test_sum_tree.py::test_no_drift_after_a_million_updates`` covers the bare sum
+``tests/learner/replay/test_sum_tree.py::test_no_drift_after_a_million_updates`` covers the bare sum
 tree under 1e6 random leaf writes. This drives what the trainer drives (buffer.add with masks and
 both sources, sampling.on_insert / sample / update / on_localisation with the Semantic PER
 config of the verified-CF methods) through more than 1e6 priority writes on a small ring that

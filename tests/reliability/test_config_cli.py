@@ -74,7 +74,7 @@ CASES = {
 }
 
 
-# Non-finite and nonsense numbers (issue 21, item 3): comparisons with NaN are all False, so
+# Non-finite and nonsense numbers: comparisons with NaN are all False, so
 # checks like ``lr <= 0`` used to let NaN and inf through to a failure minutes later, or none.
 NONFINITE = {
     "sac.actor_lr=nan": "sac.actor_lr must be a finite number, got nan",

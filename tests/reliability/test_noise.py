@@ -1,4 +1,4 @@
-"""The one useful line is not buried (issue 21, item 8): a checkpoint fallback without orbax's
+"""The one useful line is not buried: a checkpoint fallback without orbax's
 event-loop tracebacks, probe renderers closed explicitly, Ctrl-C as one line with the resume
 command, and a replaced checkpoint described by what was found in it."""
 

@@ -1,4 +1,4 @@
-"""Smaller input and housekeeping fixes (issue 21, item 9): strict grid seeds, safe grid names,
+"""Smaller input and housekeeping fixes: strict grid seeds, safe grid names,
 valid fields listed, a missing --reference refused, the total_steps round-up said, and MuJoCo's
 warning log written into the run folder."""
 
@@ -11,8 +11,8 @@ import pytest
 
 from mjx_vcf.errors import PREFIX
 from tests.reliability.test_run_dir import TINY_TRAIN
-from tests.test_grid import _write_spec
-from tests.test_train import tiny_config
+from tests.runs import tiny_config
+from tests.runs import write_grid_spec as _write_spec
 
 
 def _one_line(capsys) -> str:

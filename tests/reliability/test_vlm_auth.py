@@ -1,4 +1,4 @@
-"""A rejected key or an unknown model is fatal, one line, before any training (issue 21, item 2);
+"""A rejected key or an unknown model is fatal, one line, before any training;
 other VLM failures stay counted fallbacks, summarised at the end of the run.
 
 The real anthropic SDK talks to a stdlib HTTP server on 127.0.0.1 (real sockets) that answers
@@ -17,8 +17,8 @@ import pytest
 
 from mjx_vcf.config.train import TrainConfig
 from mjx_vcf.errors import PREFIX, UserError
-from tests.test_train import tiny_config
-from tests.test_vlm_channel import _as_overrides
+from tests.host.test_vlm_channel import _as_overrides
+from tests.runs import tiny_config
 
 KEY = "sk-ant-api03-AUTH-SENTINEL-0f1e2d3c4b5a69788796a5b4c3d2e1f0"
 

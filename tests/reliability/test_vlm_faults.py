@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from mjx_vcf.config.train import TrainConfig
+from tests.host.test_vlm_channel import _as_overrides
 from tests.reliability.conftest import rel_config
 from tests.reliability.fault_server import (
     DEFAULT_SCHEDULE,
@@ -24,7 +25,6 @@ from tests.reliability.fault_server import (
     train_through_faulty_api,
 )
 from tests.reliability.harness import rows
-from tests.test_vlm_channel import _as_overrides
 
 SENTINEL = "sk-ant-api03-RELIABILITY-SENTINEL-7f3a9c0e5b1d4a2f8e6c"
 BUDGET_USD = 0.25

@@ -1,4 +1,4 @@
-"""Running a grid (issue 7): every planned cell that is not done, trained (or resumed) by one
+"""Running a grid: every planned cell that is not done, trained (or resumed) by one
 ``Trainer`` run per cell -- or per pack of cells sharing one program -- with a record per
 invocation.
 

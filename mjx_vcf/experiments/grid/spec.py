@@ -1,4 +1,4 @@
-"""A grid spec (issue 7): one YAML file naming the (method, env) cells of an experiment, parsed and
+"""A grid spec: one YAML file naming the (method, env) cells of an experiment, parsed and
 validated into a :class:`GridSpec` before anything is planned or trained.
 
 The schema is in experiments/README.md. Step counts may be written ``500_000``, ``"500k"`` or

@@ -66,7 +66,7 @@ class CellResult:
         A run's evaluation at step k is what a run of horizon k logs at its end (k a whole number of
         evaluation chunks): no schedule of the device program depends on ``total_steps`` (PER's
         beta anneals over its own ``beta_steps``) and evaluation episodes depend only on the seed
-        and the evaluation's index (tests/test_train.py: a 400-step pack's evaluations are the
+        and the evaluation's index (tests/host/test_trainer.py: a 400-step pack's evaluations are the
         600-step run's)."""
         hit = np.flatnonzero(self.steps == env_steps)
         return [float(v) for v in self.success[hit[0]]] if len(hit) else None

@@ -21,8 +21,6 @@ from tests.runs import TINY_GRID as TINY
 from tests.runs import eval_rows as _eval_rows
 from tests.runs import write_grid_spec as _write_spec
 
-pytestmark = pytest.mark.slow
-
 T_975 = {1: 12.706204736174707, 2: 4.302652729911275}
 """Student t 97.5% quantiles (tables), for the hand computations."""
 

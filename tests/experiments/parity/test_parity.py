@@ -1,5 +1,5 @@
 """Parity of our Fetch envs with the real gymnasium-robotics ``Fetch*-v4`` (small versions of the
-sections of ``python -m mjx_vcf.experiments.parity.suite``; PARITY.md has the full-size numbers)."""
+sections of ``python -m mjx_vcf.experiments.parity.suite``; docs/PARITY.md has the full-size numbers)."""
 
 from __future__ import annotations
 
