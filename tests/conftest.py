@@ -65,20 +65,31 @@ SLOW_MODULES = frozenset(
         "tests/host/test_vlm_channel.py",
         "tests/experiments/grid/test_grid.py",
         "tests/program/test_distributed.py",
+        "tests/reliability/test_kill_resume.py",
+        "tests/reliability/test_vlm_faults.py",
     }
 )
 """Files whose tests train whole runs or grids, in this process or in subprocesses: marked
 ``slow``, with every MJX test (marked ``mjx``), so that ``pytest -m "not slow"`` is the inner loop
 (CONTRIBUTING.md). The full suite runs them all."""
 
+SLOW_TESTS = frozenset(
+    {
+        "tests/reliability/test_nonfinite.py::test_nonfinite_reward_or_loss_stops_at_its_step",
+        "tests/reliability/test_vlm_auth.py::test_failed_calls_are_summarised_loudly",
+    }
+)
+"""Whole-run tests in files whose other tests are quick (node ids without parameters)."""
+
 
 def pytest_collection_modifyitems(config, items) -> None:
     """Every file but SPREAD_MODULES is one xdist group (``--dist loadgroup``): its module and
     session fixtures, e.g. the trained runs the equality tests share, are built once, on one
-    worker. SLOW_MODULES' tests and MJX tests are marked slow."""
+    worker. SLOW_MODULES' and SLOW_TESTS' tests and MJX tests are marked slow."""
     for item in items:
         path = item.nodeid.split("::", 1)[0]
         if path not in SPREAD_MODULES:
             item.add_marker(pytest.mark.xdist_group(path))
-        if path in SLOW_MODULES or item.get_closest_marker("mjx") is not None:
+        test = item.nodeid.split("[", 1)[0]
+        if path in SLOW_MODULES or test in SLOW_TESTS or item.get_closest_marker("mjx") is not None:
             item.add_marker(pytest.mark.slow)
