@@ -149,7 +149,7 @@ def test_train_help_is_the_field_docstrings(capsys):
 
 
 def test_the_readme_flag_example_builds_its_config():
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
     example = "mjx-vcf train --env FetchPush --sac.gamma 0.95 --her.n-sampled-goal 8 --set cf.candidates=8"
     assert f"`{example}`" in readme
     config = _config(*example.split()[2:])

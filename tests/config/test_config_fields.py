@@ -14,7 +14,7 @@ import pytest
 from mjx_vcf.config import fields
 from mjx_vcf.config.train import METHODS, SACConfig, TrainConfig
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 # The four lists as they were written out by hand in four modules, before they became roles.
 HAND_WRITTEN = {
