@@ -65,7 +65,9 @@ SLOW_MODULES = frozenset(
         "tests/host/test_vlm_channel.py",
         "tests/experiments/grid/test_grid.py",
         "tests/program/test_distributed.py",
+        "tests/reliability/test_foreign_checkpoints.py",
         "tests/reliability/test_kill_resume.py",
+        "tests/reliability/test_one_writer.py",
         "tests/reliability/test_vlm_faults.py",
     }
 )
@@ -75,6 +77,8 @@ SLOW_MODULES = frozenset(
 
 SLOW_TESTS = frozenset(
     {
+        "tests/reliability/test_error_lines.py::test_sigterm_to_a_parallel_grid_ends_cleanly_and_stays_resumable",
+        "tests/reliability/test_error_lines.py::test_a_full_disk_then_a_read_only_folder_are_one_line_and_the_run_survives",
         "tests/reliability/test_nonfinite.py::test_nonfinite_reward_or_loss_stops_at_its_step",
         "tests/reliability/test_vlm_auth.py::test_failed_calls_are_summarised_loudly",
     }

@@ -111,3 +111,8 @@ def write_grid_spec(path, **changes) -> str:
     with open(path, "w") as f:
         yaml.safe_dump({**TINY_GRID, **changes}, f)
     return str(path)
+
+
+def write_fetch_grid_spec(path, **changes) -> str:
+    """TINY_GRID on the Fetch task (``FETCH_ENV``), for grid tests whose cells must be Fetch's."""
+    return write_grid_spec(path, **{"envs": [FETCH_ENV], **changes})

@@ -19,7 +19,7 @@ from mjx_vcf.cli import main
 from mjx_vcf.host import checkpoint
 from tests.reliability.harness import FAST_COMPILE, assert_one_line_user_error, child_env
 from tests.reliability.test_one_writer import TINY_TRAIN
-from tests.test_grid import _write_spec
+from tests.runs import write_fetch_grid_spec as _write_spec
 
 
 @pytest.mark.parametrize(

@@ -18,7 +18,7 @@ import pytest
 from mjx_vcf.cli import main
 from mjx_vcf.host import runlock
 from tests.reliability.harness import FAST_COMPILE, ROOT, assert_one_line_user_error, child_env
-from tests.test_grid import _write_spec
+from tests.runs import write_fetch_grid_spec as _write_spec
 
 TINY_TRAIN = [
     "--env", "FetchReach", "--backend", "mujoco", "--num-envs", "2", "--seeds", "1,2", "--warmup", "100",
