@@ -331,6 +331,7 @@ class Group:
         both None for a group that does not verify on device)."""
         states, metrics = end.states, end.metrics
         if end.pending is not None:
+            assert result is not None, "the Program verifies every group's pending candidates"
             states, post = jax.vmap(self._write_verified)(states, end.pending, result)
             metrics = {**metrics, **post}
         return states, RoundOut(metrics, end.health, end.vlm_out)
