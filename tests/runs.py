@@ -116,3 +116,8 @@ def write_grid_spec(path, **changes) -> str:
 def write_fetch_grid_spec(path, **changes) -> str:
     """TINY_GRID on the Fetch task (``FETCH_ENV``), for grid tests whose cells must be Fetch's."""
     return write_grid_spec(path, **{"envs": [FETCH_ENV], **changes})
+
+
+def fetch_tiny_config(out_dir: str, **overrides) -> TrainConfig:
+    """``tiny_config`` on the Fetch task (``FETCH_ENV``), for whole-run tests that need Fetch."""
+    return tiny_config(out_dir, **{"env": FETCH_ENV, **overrides})

@@ -30,7 +30,10 @@ os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 
 from mjx_vcf.cli import main
 from mjx_vcf.host import runlock
-from tests.test_grid import TINY
+from tests.runs import FETCH_ENV, TINY_GRID
+
+TINY = {**TINY_GRID, "envs": [FETCH_ENV]}
+"""The tiny grid on the Fetch task, as these cases were written for."""
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

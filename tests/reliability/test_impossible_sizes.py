@@ -13,7 +13,7 @@ import time
 import pytest
 
 from mjx_vcf.config import memory
-from tests.test_train import tiny_config
+from tests.runs import fetch_tiny_config as tiny_config
 
 LIMIT = 4 * 1024**3
 """The child's address-space limit (``ulimit -v 4G``): JAX and the trainer load in about 1 GiB."""

@@ -2,7 +2,7 @@
 (a torn last line, a success rate out of [0, 1], steps out of order, summary.json or eval.csv
 disagreeing with metrics.jsonl) is shown as ``damaged`` with the reason, never reported.
 
-One real one-cell grid (the tiny CPU run of tests/test_grid.py) is trained once; each case damages
+One real one-cell grid (the tiny CPU run of tests/runs.py, on FetchReach) is trained once; each case damages
 a copy of it.
 """
 
@@ -20,7 +20,10 @@ import yaml
 
 from mjx_vcf.cli import main
 from mjx_vcf.experiments.report.cell_results import load_results
-from tests.test_grid import TINY
+from tests.runs import FETCH_ENV, TINY_GRID
+
+TINY = {**TINY_GRID, "envs": [FETCH_ENV]}
+"""The tiny grid on the Fetch task, as these cases were written for."""
 
 
 @pytest.fixture(scope="module")

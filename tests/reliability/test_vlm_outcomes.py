@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 
 from mjx_vcf.config.train import TrainConfig
+from tests.host.test_vlm_channel import _as_overrides
 from tests.reliability.fault_server import FaultyMessagesAPI
-from tests.test_train import tiny_config
-from tests.test_vlm_channel import _as_overrides
+from tests.runs import fetch_tiny_config as tiny_config
 
 KEY = "sk-ant-api03-OUTCOME-SENTINEL-0000000000000000000000"
 
