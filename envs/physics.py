@@ -319,7 +319,8 @@ class WarpPhysics(MjxPhysics):
         from mujoco.mjx.warp import smooth as warp_smooth
         from mujoco.mjx.warp import types as mjxw_types
 
-        warp.config.quiet = True  # one line per loaded kernel module otherwise
+        # One line per loaded kernel module otherwise (warp 1.14 deprecates config.quiet for this).
+        warp.config.log_level = warp.LOG_WARNING
 
         self._bind(model, task, index, snapshot)
         self._warp_smooth = warp_smooth

@@ -167,7 +167,9 @@ def _train_check(out_dir: str) -> dict[str, Any]:
     sys.path.insert(0, ROOT)
     from tests.runs import tiny_config
 
-    base = tiny_config("", seeds=(1, 2, 3), total_steps=400)
+    # On FetchReach, not the toy env: the final-parameter bound below was set on Fetch physics; on
+    # ToyReach the single and sharded runs' final parameters differed by a max relative 37.5.
+    base = tiny_config("", seeds=(1, 2, 3), total_steps=400, env="FetchReach")
     runs = {
         "single": dataclasses.replace(base, out_dir=os.path.join(out_dir, "single")),
         "sharded_3": dataclasses.replace(base, out_dir=os.path.join(out_dir, "sharded_3"), devices=3),

@@ -50,7 +50,7 @@ def test_checkpoint_fallback_prints_only_its_own_lines(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr[-3000:]
     after = proc.stderr.split("--- restore\n", 1)[1].splitlines()
     assert len(after) == 3, "\n".join(after[:40])  # skipping 4, restored 2, the child's own line
-    assert after[0].startswith("[checkpoint] skipping step 4 (") and "unreadable" in after[0]
+    assert after[0].startswith("[checkpoint] skipping step 4 (") and "differ from their checksums" in after[0]
     assert after[1] == "[checkpoint] restored step 2, the newest usable checkpoint"
     assert "Traceback" not in proc.stderr and "Event loop is closed" not in proc.stderr
 
