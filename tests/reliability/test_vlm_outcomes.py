@@ -100,9 +100,8 @@ def test_a_spent_budget_is_its_own_outcome_in_the_run_summary(tmp_path, monkeypa
 def test_a_spent_budget_is_its_own_outcome_in_the_probe_and_table1(tmp_path, monkeypatch, capsys) -> None:
     """``vlm probe`` with a budget smaller than one call: the row says the calls were refused for
     the budget (not an ordinary parse 0/2), and Table 1 has a budget-refused column saying 2/2."""
-    from mjx_vcf.experiments.report.table1 import table1_section
-
     from mjx_vcf.cli import main
+    from mjx_vcf.experiments.report.table1 import table1_section
 
     monkeypatch.setenv("ANTHROPIC_API_KEY", KEY)
     out = tmp_path / "probe"
