@@ -25,7 +25,7 @@ import itertools
 import resource
 from typing import Any
 
-from envs.tasks import TASKS
+from envs.tasks import REGISTRY
 
 F32 = 4
 """Bytes of every stored number (float32 / int32)."""
@@ -103,7 +103,7 @@ def env_batch_bytes(config: Any, obs: int) -> int:
 
 def estimate(config: Any) -> MemoryEstimate:
     """What the run of ``config`` (a validated TrainConfig) needs at least, over all its seeds."""
-    obs = TASKS[config.env].observation_size
+    obs = REGISTRY[config.env].observation_size
     seeds = len(config.seeds)
     return MemoryEstimate(
         seeds * replay_bytes(config, obs),
