@@ -63,12 +63,12 @@ for part in ${1//,/ }; do
         --pack --jobs "${GRID_JOBS:-3}" --compile-cache /tmp/jax_cache --time-limit $((gmax - 30)) \
         ${GRID_ONLY:+--only "$GRID_ONLY"} ;;
     fig1)  # the paper's Figure 1 at 500k (experiments/fig1_500k.yaml): the unit FIG1_ONLY names, e.g.
-      # env=FetchSlide,method=her,method=oracle-cf, one worker per cell sharing the GPU; the cells
-      # checkpoint at their last round boundary that fits and stop; a repeated call on the same host resumes.
+      # env=FetchSlide, its cells one packed program (one learner of 8 methods x 3 seeds); the pack
+      # checkpoints at its last round boundary that fits and stops; a repeated call on the same host resumes.
       fmax=$(left)
       job fig1 240 "$fmax" python3 -m mjx_vcf.cli grid experiments/fig1_500k.yaml --out /tmp/runs/fig1_500k \
-        --jobs "${FIG1_JOBS:-2}" --compile-cache /tmp/jax_cache --time-limit $((fmax - 40)) --no-report \
-        --only "${FIG1_ONLY:?name the unit: FIG1_ONLY=env=FetchSlide,method=her,method=oracle-cf}" ;;
+        --pack --jobs "${FIG1_JOBS:-1}" --compile-cache /tmp/jax_cache --time-limit $((fmax - 40)) --no-report \
+        --only "${FIG1_ONLY:?name the unit: FIG1_ONLY=env=FetchSlide,method=uniform,...}" ;;
     packbench)  # what packing buys on the GPU: three methods alone vs packed (compile + round times)
       job packbench 200 400 python3 benchmarks/pack_bench.py --env FetchPush --methods her,per,oracle-cf \
         --num-envs 64 --backend mjx --rounds 2 --out "$OUT" ;;

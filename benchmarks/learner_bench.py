@@ -6,11 +6,12 @@ For each method it builds the real training Program, fills the replay with warm-
 real program, then times jitted scans of ``updates_per_step`` (= num_envs at UTD 1) updates of every
 seed, all seeds vmapped as in training:
 
-* ``updates``: the trainer's own ``Group.updates`` (sample -> HER relabel -> inputs -> SAC
+* ``updates``: the trainer's own ``Learners.updates`` (sample -> HER relabel -> inputs -> SAC
   update -> new priorities), i.e. the learning part of one vector step;
-* ``sequential``: the same updates with each one drawing its own batch inside the scan, the
-  whole seed state (replay included) in the scan's carry -- how ``Group.updates`` worked before it
-  drew the batches of a priority-free sampler up front (for PER samplers the two are one code);
+* ``sequential``: the same updates written out here, each drawing its own batch inside the scan,
+  the whole seed state (replay included) in the scan's carry -- since a pack is one learner, what
+  ``Learners.updates`` does for every sampler (before, priority-free samplers drew their batches
+  up front);
 * ``draw``: sampling + HER relabelling + normalised inputs alone (what the update is fed);
 * ``sac``: ``sac.update`` alone on one fixed batch per seed: the floor, the paper's update
   (batch 256, twin Q + actor + alpha);
@@ -76,20 +77,20 @@ def bench_method(args: argparse.Namespace, method: str) -> dict[str, Any]:
         base, warmup_steps=args.fill_rounds * args.num_envs * base.horizon
     ).validate()
     program = Program((config,))
-    g = program.groups[0]
+    g, run = program.learners, program.groups[0]
     (states,), progress = program.init_states(program.seed_keys())
     fill = program.run_rounds.lower((states,), progress, args.fill_rounds).compile()
     (states,), progress, _ = fill((states,), progress)
     env_steps = progress.env_steps
     c, n_updates = config, g.updates_per_step
-    keys = jax.random.split(jax.random.PRNGKey(7), n_updates * g.n_seeds).reshape(n_updates, g.n_seeds, 2)
+    keys = jax.random.split(jax.random.PRNGKey(7), n_updates * g.n_members).reshape(n_updates, g.n_members, 2)
 
     def updates(st):
-        return g.updates(st, jax.random.PRNGKey(7), env_steps)
+        return g.updates(st, g.update_keys((jax.random.PRNGKey(7),)), env_steps)
 
     def sequential(st):  # every update draws its own batch, the whole seed state in the carry
         def body(s2, k):
-            return jax.vmap(g._update_one, in_axes=(0, 0, None))(s2, k, env_steps)
+            return g._vmap(g._update_one, (0, 0, None))(s2, k, env_steps)
 
         return jax.lax.scan(body, st, keys)
 
@@ -98,8 +99,8 @@ def bench_method(args: argparse.Namespace, method: str) -> dict[str, Any]:
         ep, t, weight = sampling.sample(s.replay, k_sample, c.sac.batch_size, env_steps, c.sampler)
         tb = her.make_batch(k_her, s.replay, ep, t, g.env.compute_reward, c.her)
         batch = sac.Batch(
-            x=g.inputs(s, tb.obs, tb.goal), action=tb.action, reward=tb.reward,
-            next_x=g.inputs(s, tb.next_obs, tb.goal), weight=weight,
+            x=run.inputs(s, tb.obs, tb.goal), action=tb.action, reward=tb.reward,
+            next_x=run.inputs(s, tb.next_obs, tb.goal), weight=weight,
         )  # fmt: skip
         return ep, t, batch
 
@@ -119,7 +120,7 @@ def bench_method(args: argparse.Namespace, method: str) -> dict[str, Any]:
 
         return jax.lax.scan(body, sac_states, keys)
 
-    row: dict[str, Any] = {"method": method, "updates_per_vector_step": n_updates, "seeds": g.n_seeds}
+    row: dict[str, Any] = {"method": method, "updates_per_vector_step": n_updates, "seeds": g.n_members}
     for name, fn, arg, chained in (
         ("updates", updates, states, True),
         ("sequential", sequential, states, True),
@@ -146,7 +147,7 @@ def bench_method(args: argparse.Namespace, method: str) -> dict[str, Any]:
     print(
         f"[learner] {method}: updates {row['updates_us_per_update']:.0f} us, sequential "
         f"{row['sequential_us_per_update']:.0f} us, draw {row['draw_us_per_update']:.0f} us, "
-        f"sac {row['sac_us_per_update']:.0f} us per update ({g.n_seeds} seeds), ratio {row['ratio_updates_to_sac']:.2f}",
+        f"sac {row['sac_us_per_update']:.0f} us per update ({g.n_members} seeds), ratio {row['ratio_updates_to_sac']:.2f}",
         flush=True,
     )
     return row

@@ -21,20 +21,29 @@
 # So the 24 cells that need no VLM (36M env steps) need about 2.2-4.5 GPU-hours; the FetchSlide row's
 # five priority cells about 30-60 min.
 #
-# On GPU hosts held only for short stretches (e.g. 10-minute commands, 30 minutes a host): a checkpoint holds
-# each seed's replay buffer (too large to carry between hosts), so a cell must finish on the host
-# that started it. One unit = two cells of one env as two workers sharing the GPU (`--jobs 2`),
-# ~20-25 min, i.e. two or three back-to-back calls on the warm host, each stopping at a checkpointed
-# round boundary before its limit (`--time-limit`) and the next resuming from /tmp/runs. Every call
-# returns the run directories without checkpoints (benchmarks/gpu_session.sh `fig1` part), so a
-# finished cell is kept even if the host is taken back; commit them under results/fig1_500k and
-# `bash benchmarks/device_prep.sh` carries them to the next host, whose grid skips them.
-# Order (partial results useful first; FIG1_ONLY names a unit):
-#   1. env=FetchSlide,method=her,method=oracle-cf        5. env=FetchPush,method=her,method=oracle-cf
-#   2. env=FetchSlide,method=geometric-cf,method=semantic-per
-#   3. env=FetchSlide,method=per,method=uniform          6-8. FetchPush as 2-4
-#   4. env=FetchSlide,method=her+per,method=vlm-rb       9-12. FetchPickAndPlace as 1-4
-#   FIG1_ONLY=env=FetchSlide,method=her,method=oracle-cf BUDGET=570 bash benchmarks/gpu_session.sh fig1
+# GPU plan: ONE PACK PER ENV (`--pack`). The 8 methods that need no VLM share every setting but
+# their method numbers, so each env's 8 cells are one packed program whose 8 x 3 seeds are the 24
+# members of one vmapped learner: one update scan per vector step instead of eight (on a GPU one
+# SAC update is launch-bound, so eight scans cost about eight times one; mjx_vcf/program/group.py).
+# On this CPU the structure is measured (benchmarks/results/pack_structure_cpu.json: the while
+# loops of a round of a 6-method pack, 37 before, 18 after, 17 for one method alone); the GPU
+# round time of the 8-method pack against the single `her` run is not measured yet, so the cost
+# above still counts eight scans. Commands owed on a GPU host (same host, one call):
+#   python benchmarks/pack_bench.py --env FetchPush --num-envs 200 --backend mjx --rounds 2 \
+#     --methods uniform,per,her,her+per,semantic-per,vlm-rb,oracle-cf,geometric-cf
+#   python benchmarks/pack_bench.py --env FetchPush --num-envs 200 --backend mjx --rounds 2 --methods her
+# (target: the pack's learning round <= 1.5x the `her` run's), then the same with --backend warp.
+#
+# A checkpoint holds each seed's replay buffer (too large to carry between hosts), so a pack must
+# finish on the host that started it; each call stops at a checkpointed round boundary before its
+# limit (`--time-limit`) and the next resumes from /tmp/runs. Every call returns the run directories
+# without checkpoints (benchmarks/gpu_session.sh `fig1` part), so finished cells are kept even if
+# the host is taken back; commit them under results/fig1_500k and `bash benchmarks/device_prep.sh`
+# carries them to the next host, whose grid skips them. Order (one env's pack per unit):
+#   1. env=FetchSlide,method=uniform,method=per,method=her,method=her+per,method=semantic-per,method=vlm-rb,method=oracle-cf,method=geometric-cf
+#   2. env=FetchPush,method=uniform,method=per,method=her,method=her+per,method=semantic-per,method=vlm-rb,method=oracle-cf,method=geometric-cf
+#   3. env=FetchPickAndPlace,method=uniform,method=per,method=her,method=her+per,method=semantic-per,method=vlm-rb,method=oracle-cf,method=geometric-cf
+#   FIG1_ONLY=env=FetchSlide,method=uniform,method=per,method=her,method=her+per,method=semantic-per,method=vlm-rb,method=oracle-cf,method=geometric-cf BUDGET=570 bash benchmarks/gpu_session.sh fig1
 name: fig1_500k
 description: >-
   Final evaluation success on FetchSlide, FetchPush and FetchPickAndPlace, every method trained

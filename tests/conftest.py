@@ -65,6 +65,8 @@ SLOW_MODULES = frozenset(
         "tests/host/test_vlm_channel.py",
         "tests/experiments/grid/test_grid.py",
         "tests/program/test_distributed.py",
+        "tests/program/test_pack_equality.py",
+        "tests/program/test_pack_faults.py",
         "tests/reliability/test_foreign_checkpoints.py",
         "tests/reliability/test_kill_resume.py",
         "tests/reliability/test_one_writer.py",

@@ -8,6 +8,8 @@ import dataclasses
 import json
 import os
 
+import numpy as np
+
 from mjx_vcf.config.train import TrainConfig
 
 TOY_ENV = "ToyReach"
@@ -68,6 +70,31 @@ def train_rows(run_dir: str) -> list[tuple]:
     return [
         (r["env_steps"], tuple(r["critic_loss"]), tuple(r["q_mean"])) for r in metrics_of(run_dir, "train")
     ]
+
+
+PACK_RTOL = 1e-4
+"""How far a priority-free pack member's logged numbers may lie from its single run's (relative;
+:func:`assert_rows_close`)."""
+PRIORITISED_RTOL = 0.25
+"""The same for prioritised members, whose draws turn rounding differences into other samples."""
+EVAL_ATOL = 2.0
+"""How far an evaluation's mean return (env steps of reward -1 per episode) may lie."""
+
+
+def assert_rows_close(
+    got: list[tuple], want: list[tuple], rtol: float = PACK_RTOL, atol: float | None = None
+) -> None:
+    """Rows of (env step, per-seed values...) equal in their steps and close in their values: a
+    pack's runs are one vmapped learner over more members than a single run's, XLA rounds a wider
+    batched matmul differently in the last bit (6e-8 after 100 updates on this CPU), and
+    prioritised draws and the physics carry such differences on (tests/program/test_pack_equality.py
+    measures the drift)."""
+    assert [r[0] for r in got] == [r[0] for r in want]
+    for g, w in zip(got, want, strict=True):
+        for a, b in zip(g[1:], w[1:], strict=True):
+            np.testing.assert_allclose(
+                np.asarray(a), np.asarray(b), rtol=rtol, atol=rtol if atol is None else atol
+            )
 
 
 def cf_rows(run_dir: str) -> list[tuple]:

@@ -27,6 +27,8 @@ ROLES: dict[str, str] = {
     "program: runs that differ only in these share one compiled Program",
     "per_group": "may differ between the runs of one packed Program (each run keeps its own learners, "
     "replay, sampler and channels; the rest is the shared env batch and schedule)",
+    "learner_shape": "sets the shape of the learners' arrays (widths, batch, replay): the runs of one "
+    "packed Program, one vmapped learner, must agree on it even where it is per_group",
     "resume_may_change": "a --resume may change it: the horizon (extended only) and fields that change "
     "how a run is logged, kept or placed, never what it computes",
     "unhashed": "left out of a grid cell's config hash: changing it leaves a finished cell finished",

@@ -92,7 +92,7 @@ def nested_problems(obj: Any) -> list[str]:
 
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
-    hidden: tuple[int, ...] = (256, 256)
+    hidden: tuple[int, ...] = field((256, 256), learner_shape=True)
     """Hidden widths of the actor and of each critic (ReLU)."""
     actor_lr: float = 3e-4
     """Adam learning rate of the actor."""
@@ -108,7 +108,7 @@ class SACConfig:
     """Entropy target for alpha auto-tuning; None means -action_size (-4 on Fetch)."""
     init_alpha: float = 1.0
     """Initial entropy temperature."""
-    batch_size: int = 256
+    batch_size: int = field(256, learner_shape=True)
     """Transitions per gradient step."""
     clip_target_q: bool = False
     """Clip the TD target to [-1/(1-gamma), 0] (the range of sparse -1/0 returns). Off: plain SAC."""
@@ -166,7 +166,7 @@ class TrainConfig:
     """Gradient updates per env step; num_envs * utd updates per vector step (must be a whole number)."""
     warmup_steps: int = field(10_000, flag="--warmup")
     """Env steps (per seed) of uniform-random actions before learning; rounded up to whole episode rounds."""
-    replay_capacity: int = field(1_000_000, per_group=True)
+    replay_capacity: int = field(1_000_000, per_group=True, learner_shape=True)
     """Replay capacity in transitions (per seed)."""
     seeds: tuple[int, ...] = field((42, 123, 999), per_group=True)
     """Seeds trained together in one program (vmap)."""

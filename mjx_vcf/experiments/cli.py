@@ -157,7 +157,7 @@ def _add_grid(subparsers: Any) -> None:
         "--pack",
         action="store_true",
         help="train each env's cells as one packed program (physics compiled once, stepped as one batch; "
-        "same numbers as cell-by-cell)",
+        "the cells' seeds one vmapped learner with one update scan; cell-by-cell numbers up to float32 rounding drift)",
     )
     g.add_argument(
         "--launcher",

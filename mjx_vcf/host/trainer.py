@@ -127,7 +127,8 @@ def refuse_impossible_sizes(configs: tuple[TrainConfig, ...]) -> None:
 class Trainer:
     """Host loop: chunks of rounds, evaluation, logging, checkpoints, resume -- of one run, or of a
     pack of runs (:meth:`packed`) that share one Program, each with its own run directory, logs,
-    checkpoints and summary exactly as if it had run alone."""
+    checkpoints and summary as if it had run alone (its numbers up to float32 rounding drift:
+    a pack's seeds are one wider vmapped learner)."""
 
     def __init__(self, config: TrainConfig, run_dir: str | None = None, mesh: distributed.Mesh | None = None):
         """``mesh`` overrides ``config.devices`` (see mjx_vcf.program.distributed and docs/distributed.md)."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from flax import struct
+from jax.typing import ArrayLike
 
 
 @struct.dataclass
@@ -39,7 +40,7 @@ def update(stats: RunningStats, x: jax.Array) -> RunningStats:
     return RunningStats(total, mean, m2)
 
 
-def normalize(stats: RunningStats, x: jax.Array, clip: float, min_std: float = 1e-2) -> jax.Array:
+def normalize(stats: RunningStats, x: jax.Array, clip: ArrayLike, min_std: float = 1e-2) -> jax.Array:
     """(x - mean) / max(std, min_std), clipped to [-clip, clip]; identity before any data."""
     std = jnp.maximum(stats.std, min_std)
     z = (x - stats.mean) / std

@@ -1,7 +1,9 @@
 """Soft Actor-Critic (Haarnoja et al., 2018): losses and one jitted update step.
 
 Pure functions over :class:`SACState`; inputs are already-normalised ``x = [obs, goal]`` vectors,
-so the learner knows nothing about goals, HER or replay.
+so the learner knows nothing about goals, HER or replay. The networks (:class:`SACNets`) carry only
+shapes; every number of the update (learning rates, gamma, tau, the entropy target, ...) is data,
+:class:`SACParams`, so learners that differ only in numbers run as one vmapped update.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -29,12 +32,59 @@ class SACState:
 
 
 class SACNets(NamedTuple):
+    """The networks of a learner: shapes only (hidden widths, action size)."""
+
     actor: Actor
     critic: TwinCritic
-    actor_tx: optax.GradientTransformation
-    critic_tx: optax.GradientTransformation
-    alpha_tx: optax.GradientTransformation
-    target_entropy: float
+    action_size: int
+
+
+@struct.dataclass
+class SACParams:
+    """The numbers of a SAC update as arrays (scalars per learner; a leading learner axis when
+    vmapped). Built on the host from a :class:`SACConfig` (:meth:`of`): what the config computes
+    in Python doubles (1 - tau, the clip bound) is computed there too, so a learner fed these
+    arrays does the arithmetic of one that closed over the config's floats."""
+
+    actor_lr: jax.Array
+    critic_lr: jax.Array
+    alpha_lr: jax.Array
+    gamma: jax.Array
+    tau: jax.Array
+    keep: jax.Array  # 1 - tau
+    target_entropy: jax.Array
+    init_alpha: jax.Array
+    clip_target_q: jax.Array  # bool
+    clip_low: jax.Array  # -1 / (1 - gamma)
+    td_max: jax.Array  # bool: td_reduce == 'max'
+
+    @classmethod
+    def of(cls, config: SACConfig, action_size: int) -> SACParams:
+        entropy = -float(action_size) if config.target_entropy is None else float(config.target_entropy)
+        f32 = np.float32
+        return cls(
+            actor_lr=f32(config.actor_lr),
+            critic_lr=f32(config.critic_lr),
+            alpha_lr=f32(config.alpha_lr),
+            gamma=f32(config.gamma),
+            tau=f32(config.tau),
+            keep=f32(1.0 - config.tau),
+            target_entropy=f32(entropy),
+            init_alpha=f32(config.init_alpha),
+            clip_target_q=np.bool_(config.clip_target_q),
+            clip_low=f32(-1.0 / (1.0 - config.gamma)),
+            td_max=np.bool_(config.td_reduce == "max"),
+        )
+
+
+def _params(config: SACConfig | SACParams, nets: SACNets) -> SACParams:
+    return SACParams.of(config, nets.action_size) if isinstance(config, SACConfig) else config
+
+
+def adam(learning_rate: jax.Array) -> optax.GradientTransformation:
+    """The optimiser of every SAC parameter set. Built inside the update from the learner's own
+    rate (a traced value when vmapped); its state does not depend on the rate."""
+    return optax.adam(learning_rate)
 
 
 class Batch(NamedTuple):
@@ -46,32 +96,31 @@ class Batch(NamedTuple):
 
 
 def make_nets(config: SACConfig, action_size: int) -> SACNets:
-    target_entropy = -float(action_size) if config.target_entropy is None else float(config.target_entropy)
     return SACNets(
         actor=Actor(tuple(config.hidden), action_size),
         critic=TwinCritic(tuple(config.hidden)),
-        actor_tx=optax.adam(config.actor_lr),
-        critic_tx=optax.adam(config.critic_lr),
-        alpha_tx=optax.adam(config.alpha_lr),
-        target_entropy=target_entropy,
+        action_size=action_size,
     )
 
 
-def init(nets: SACNets, rng: jax.Array, input_size: int, action_size: int, config: SACConfig) -> SACState:
+def init(
+    nets: SACNets, rng: jax.Array, input_size: int, action_size: int, config: SACConfig | SACParams
+) -> SACState:
+    hp = _params(config, nets)
     k_actor, k_critic = jax.random.split(rng)
     x = jnp.zeros((1, input_size), jnp.float32)
     a = jnp.zeros((1, action_size), jnp.float32)
     actor_params = nets.actor.init(k_actor, x)
     critic_params = nets.critic.init(k_critic, x, a)
-    log_alpha = jnp.log(jnp.float32(config.init_alpha))
+    log_alpha = jnp.log(jnp.asarray(hp.init_alpha, jnp.float32))
     return SACState(
         actor_params=actor_params,
         critic_params=critic_params,
         target_critic_params=critic_params,
         log_alpha=log_alpha,
-        actor_opt=nets.actor_tx.init(actor_params),
-        critic_opt=nets.critic_tx.init(critic_params),
-        alpha_opt=nets.alpha_tx.init(log_alpha),
+        actor_opt=adam(hp.actor_lr).init(actor_params),
+        critic_opt=adam(hp.critic_lr).init(critic_params),
+        alpha_opt=adam(hp.alpha_lr).init(log_alpha),
     )
 
 
@@ -89,7 +138,7 @@ def critic_loss(
     state: SACState,
     batch: Batch,
     rng: jax.Array,
-    config: SACConfig,
+    hp: SACParams,
 ) -> tuple[jax.Array, dict]:
     alpha = jnp.exp(state.log_alpha)
     mean, log_std = nets.actor.apply(state.actor_params, batch.next_x)
@@ -97,9 +146,8 @@ def critic_loss(
     next_q = nets.critic.apply(state.target_critic_params, batch.next_x, next_action)  # [2, B]
     next_v = jnp.min(next_q, axis=0) - alpha * next_logp
     # Fetch never terminates (time-limit truncation only), so every transition bootstraps.
-    target = batch.reward + config.gamma * next_v
-    if config.clip_target_q:
-        target = jnp.clip(target, -1.0 / (1.0 - config.gamma), 0.0)
+    target = batch.reward + hp.gamma * next_v
+    target = jnp.where(hp.clip_target_q, jnp.clip(target, hp.clip_low, 0.0), target)
     target = jax.lax.stop_gradient(target)
     q = nets.critic.apply(critic_params, batch.x, batch.action)  # [2, B]
     td = q - target[None]
@@ -117,40 +165,39 @@ def actor_loss(
     return jnp.mean(alpha * logp - q), logp
 
 
-def alpha_loss(log_alpha: jax.Array, logp: jax.Array, target_entropy: float) -> jax.Array:
+def alpha_loss(log_alpha: jax.Array, logp: jax.Array, target_entropy: jax.Array) -> jax.Array:
     return -jnp.mean(log_alpha * jax.lax.stop_gradient(logp + target_entropy))
 
 
 def update(
-    nets: SACNets, state: SACState, batch: Batch, rng: jax.Array, config: SACConfig
+    nets: SACNets, state: SACState, batch: Batch, rng: jax.Array, config: SACConfig | SACParams
 ) -> tuple[SACState, dict, jax.Array]:
     """One gradient step on critic, actor and alpha, then Polyak averaging of the target critic.
 
     Returns ``(state, metrics, td_abs [B])``; ``td_abs`` (reduced over the twin critics by
     ``config.td_reduce``) is what prioritised replay turns into new priorities.
     """
+    hp = _params(config, nets)
     k_critic, k_actor = jax.random.split(rng)
     (c_loss, aux), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-        state.critic_params, nets, state, batch, k_critic, config
+        state.critic_params, nets, state, batch, k_critic, hp
     )
-    c_updates, critic_opt = nets.critic_tx.update(c_grads, state.critic_opt, state.critic_params)
+    c_updates, critic_opt = adam(hp.critic_lr).update(c_grads, state.critic_opt, state.critic_params)
     critic_params = optax.apply_updates(state.critic_params, c_updates)
 
     (a_loss, logp), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
         state.actor_params, nets, state, critic_params, batch, k_actor
     )
-    a_updates, actor_opt = nets.actor_tx.update(a_grads, state.actor_opt, state.actor_params)
+    a_updates, actor_opt = adam(hp.actor_lr).update(a_grads, state.actor_opt, state.actor_params)
     actor_params = optax.apply_updates(state.actor_params, a_updates)
 
-    al_loss, al_grad = jax.value_and_grad(alpha_loss)(state.log_alpha, logp, nets.target_entropy)
-    al_update, alpha_opt = nets.alpha_tx.update(al_grad, state.alpha_opt, state.log_alpha)
+    al_loss, al_grad = jax.value_and_grad(alpha_loss)(state.log_alpha, logp, hp.target_entropy)
+    al_update, alpha_opt = adam(hp.alpha_lr).update(al_grad, state.alpha_opt, state.log_alpha)
     log_alpha = optax.apply_updates(state.log_alpha, al_update)
 
-    target = jax.tree.map(
-        lambda t, p: (1.0 - config.tau) * t + config.tau * p, state.target_critic_params, critic_params
-    )
+    target = jax.tree.map(lambda t, p: hp.keep * t + hp.tau * p, state.target_critic_params, critic_params)
     td_abs = jnp.abs(aux["td"])
-    td_abs = jnp.mean(td_abs, axis=0) if config.td_reduce == "mean" else jnp.max(td_abs, axis=0)
+    td_abs = jnp.where(hp.td_max, jnp.max(td_abs, axis=0), jnp.mean(td_abs, axis=0))
     metrics = {
         "critic_loss": c_loss,
         "actor_loss": a_loss,

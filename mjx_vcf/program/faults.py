@@ -17,6 +17,9 @@ comma-separated list of ``NAME@N``:
   - ``priority``: the first |TD error| handed to ``sampling.update`` (which has a guard: the row
     gets the insertion priority and is counted as ``td_rejected``; the run goes on).
 
+  ``NAME@STEP:MEMBER`` corrupts one learner only: row ``MEMBER`` of the program's member axis (a
+  pack's runs' seeds in order, e.g. 3 is the second seed of the second run of two-seed runs).
+
 * **Kill faults** ``kill_ckpt_{write,commit,meta}@ROUND`` SIGKILL the process while it saves the
   checkpoint of episode round ``ROUND``: ``write`` while orbax is writing the temporary directory
   (a watcher thread fires once the array directory appears), ``commit`` after orbax renamed it into
@@ -71,6 +74,8 @@ class Fault:
     """``nan_obs``, ``neg_priority``, ``kill_ckpt_write``, ..."""
     at: int
     """Env step (device faults) or episode round of the checkpoint (kill faults)."""
+    member: int | None = None
+    """Device faults: the one learner (member-axis row) corrupted; None: every learner."""
 
     @property
     def source(self) -> str:
@@ -93,12 +98,15 @@ def parse(spec: str) -> tuple[Fault, ...]:
     for item in (s.strip() for s in spec.split(",")):
         if not item:
             continue
-        name, sep, at = item.partition("@")
-        if name not in _known_names() or not sep or not at.strip().isdigit():
+        name, sep, rest = item.partition("@")
+        at, colon, member = rest.strip().partition(":")
+        member_ok = not colon or (member.isdigit() and not name.startswith("kill_"))
+        if name not in _known_names() or not sep or not at.isdigit() or not member_ok:
             raise ConfigError(
-                f"{ENV_VAR}: cannot read {item!r}; expected NAME@N with NAME one of {', '.join(_known_names())}"
+                f"{ENV_VAR}: cannot read {item!r}; expected NAME@N (a device fault: or NAME@N:MEMBER) "
+                f"with NAME one of {', '.join(_known_names())}"
             )
-        faults.append(Fault(name, int(at)))
+        faults.append(Fault(name, int(at), int(member) if colon else None))
     return tuple(faults)
 
 
@@ -118,16 +126,20 @@ class FaultPlan:
     def __bool__(self) -> bool:
         return bool(self.faults)
 
-    def inject(self, source: str, x: Any, env_steps: Any) -> Any:
+    def inject(self, source: str, x: Any, env_steps: Any, member: Any = None) -> Any:
         """``x`` with its first entry corrupted during the vector step whose post-step env-step
         counter ``env_steps`` is the first to reach a fault's ``at`` (traced). ``x``: an array
         (``[..., B]``: entry 0 of the last axis) or an observation dict (``observation[..., 0, 0]``).
-        Returns ``x`` itself, at trace time, when ``source`` has no fault."""
+        ``member``: the learner index of ``x`` (a scalar inside the member vmap, or ``[M]`` for the
+        rows of a member-axis ``x``), which a fault naming one learner must match. Returns ``x``
+        itself, at trace time, when ``source`` has no fault."""
         assert source in DEVICE_SOURCES, source
         for fault in self.faults:
             if fault.source != source:
                 continue
             hit = (env_steps >= fault.at) & (env_steps - self.stride < fault.at)
+            if fault.member is not None:
+                hit = hit & (member == fault.member)
             if isinstance(x, Mapping):
                 obs = x["observation"]
                 x = {**x, "observation": obs.at[..., 0, 0].set(jnp.where(hit, fault.value, obs[..., 0, 0]))}

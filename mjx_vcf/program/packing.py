@@ -19,18 +19,32 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_vcf.config.fields import fields_with_role
-from mjx_vcf.config.train import ConfigError, TrainConfig
+from mjx_vcf.config.train import ConfigError, SACConfig, TrainConfig
 from mjx_vcf.program import distributed
 
 PER_GROUP_FIELDS = frozenset(fields_with_role(TrainConfig, "per_group"))
-"""TrainConfig fields in which the runs of one packed Program may differ (each keeps its own
-learners, replay, sampler and channels); every other field -- the env and its physics, the env
-count, UTD and the schedule -- is shared, because the pack steps one env batch in lockstep."""
+"""TrainConfig fields in which the runs of one packed Program may differ: their numbers are data
+of the one vmapped learner (``mjx_vcf.program.group.MemberParams``) -- except the
+:data:`SHAPE_FIELDS` inside them; every other field -- the env and its physics, the env count, UTD
+and the schedule -- is shared, because the pack steps one env batch in lockstep."""
+
+SHAPE_FIELDS = (
+    *fields_with_role(TrainConfig, "learner_shape"),
+    *(f"sac.{name}" for name in fields_with_role(SACConfig, "learner_shape")),
+)
+"""Fields (role ``learner_shape``) that set the learners' array shapes: the members of one vmapped
+learner must agree on them, so they split packs like the shared fields."""
 
 
 def _shared_fields(config: TrainConfig) -> dict[str, Any]:
-    """The fields every run of a pack must agree on (all but :data:`PER_GROUP_FIELDS`)."""
-    return {k: v for k, v in config.to_dict().items() if k not in PER_GROUP_FIELDS}
+    """The fields every run of a pack must agree on (all but :data:`PER_GROUP_FIELDS`, plus
+    :data:`SHAPE_FIELDS`)."""
+    d = config.to_dict()
+    shared = {k: v for k, v in d.items() if k not in PER_GROUP_FIELDS}
+    for name in SHAPE_FIELDS:
+        head, _, rest = name.partition(".")
+        shared[name] = d[head][rest] if rest else d[head]
+    return shared
 
 
 def pack_key(config: TrainConfig) -> str:
@@ -49,7 +63,8 @@ def check_packable(configs: tuple[TrainConfig, ...]) -> None:
         if differ:
             raise ConfigError(
                 f"runs {configs[0].method!r} and {c.method!r} cannot share a packed program: they differ in "
-                f"{', '.join(differ)} (only {', '.join(sorted(PER_GROUP_FIELDS))} may differ)"
+                f"{', '.join(differ)} (only {', '.join(sorted(PER_GROUP_FIELDS))} may differ, "
+                f"and not {', '.join(SHAPE_FIELDS)})"
             )
     host = [c.method for c in configs if c.needs_vlm]
     if host and len(configs) > 1:

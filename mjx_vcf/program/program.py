@@ -2,23 +2,25 @@
 
 Device side (one ``jax.jit``), one named function per scan level, innermost first:
 
-* *update* (:meth:`~mjx_vcf.program.group.Group.updates`): per group, ``num_envs * utd`` sequential SAC
-  updates of every seed (each: sample -> HER relabel -> update -> new priorities);
-* *vector step* (:meth:`Program._vector_step`): every group acts, the joint env batch steps once,
-  and every group updates (a scalar ``lax.cond`` outside the seed vmap: warm-up or learning, a
+* *update* (:meth:`~mjx_vcf.program.group.Learners.updates`): ``num_envs * utd`` sequential SAC
+  updates of every member (each: sample -> HER relabel -> update -> new priorities), ONE scan for
+  all the runs of a pack (their seeds are the members of one vmapped learner);
+* *vector step* (:meth:`Program._vector_step`): every member acts, the joint env batch steps once,
+  and every member updates (a scalar ``lax.cond`` outside the member vmap: warm-up or learning, a
   real branch);
 * *round* (:meth:`Program._round`): reset ``num_envs`` envs per seed, scan the 50 vector steps of
-  the episode, then store the finished episodes, update the normalisers and write the
-  counterfactuals (:meth:`~mjx_vcf.program.group.Group.end_round`, every group's candidates verified in
-  one rollout);
+  the episode, then store the finished episodes, update the normalisers and localise failures
+  (:meth:`~mjx_vcf.program.group.Learners.end_round`) and run each run's counterfactual channel on
+  its slice of the member axis (every run's candidates verified in one rollout);
 * *chunk* (:meth:`Program._run_rounds`, jitted as ``run_rounds``): scan ``n`` rounds.
 
 All seeds run in lockstep through ``vmap``. A single run is a pack of one: states, keys and
-outputs are always tuples with one entry per group (config), ``(states,)`` for a lone run. What
-crosses between the scan levels and between the Program and its groups is named:
-:class:`StepCarry`, :class:`StepKeys`, :class:`StepOut`, :class:`RoundKeys` here,
-:class:`~mjx_vcf.program.group.StepRecord`, :class:`~mjx_vcf.program.group.RoundEnd` and
-:class:`~mjx_vcf.program.group.RoundOut` (what ``run_rounds`` returns per group) in the group.
+outputs at the program's boundary are always tuples with one entry per group (config),
+``(states,)`` for a lone run. What crosses between the scan levels and between the Program and
+its learners is named: :class:`StepCarry`, :class:`StepKeys`, :class:`StepOut`,
+:class:`RoundKeys` here, :class:`~mjx_vcf.program.group.StepRecord`,
+:class:`~mjx_vcf.program.group.RoundEnd`, :class:`~mjx_vcf.program.group.Proposed` and
+:class:`~mjx_vcf.program.group.RoundOut` (what ``run_rounds`` returns per group) in the learners.
 The host loop around it (evaluation, logs, checkpoints) is :class:`mjx_vcf.host.trainer.Trainer`.
 """
 
@@ -34,6 +36,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 import envs
@@ -42,7 +45,17 @@ from mjx_vcf.channels.verifier import VerifyResult
 from mjx_vcf.config.fields import fields_with_role
 from mjx_vcf.config.train import ConfigError, TrainConfig
 from mjx_vcf.program import distributed, faults
-from mjx_vcf.program.group import Group, RoundEnd, RoundOut, SeedState, StepRecord
+from mjx_vcf.program.group import (
+    Channel,
+    Group,
+    Learners,
+    Proposed,
+    RoundEnd,
+    RoundOut,
+    SeedState,
+    StepRecord,
+    episode_major,
+)
 from mjx_vcf.program.health import nonfinite
 from mjx_vcf.program.packing import check_packable, concat_seeds, max_worlds, split_seeds
 
@@ -60,37 +73,39 @@ class Progress:
 
 
 class StepCarry(NamedTuple):
-    """What the vector steps of a round carry: every group's seed states, the joint env batch,
-    and the shared counters."""
+    """What the vector steps of a round carry: every member's state (one member-axis tree), the
+    joint env batch, and the shared counters."""
 
-    states: tuple[SeedState, ...]  # per group
-    env: State  # [S, N] over every group's seeds
+    states: SeedState  # [M]
+    env: State  # [M, N] over every run's seeds
     env_steps: jax.Array
     updates: jax.Array
 
 
 class StepOut(NamedTuple):
-    """What one vector step yields (stacked to ``[T, ...]`` by the round's scan), per group."""
+    """What one vector step yields (stacked to ``[T, ...]`` by the round's scan), member axis first."""
 
-    records: tuple[StepRecord, ...]
-    metrics: tuple[dict[str, jax.Array], ...]  # the step's update metrics [S]
+    records: StepRecord
+    metrics: dict[str, jax.Array]  # the step's update metrics [M]
     learn: jax.Array  # () bool, whether the step updated the learners
-    bad: tuple[dict[str, jax.Array], ...]  # [S] non-finite flags (mjx_vcf.program.health.nonfinite)
+    bad: dict[str, jax.Array]  # [M] non-finite flags (mjx_vcf.program.health.nonfinite)
 
 
 class StepKeys(NamedTuple):
-    """One vector step's keys, per group (the round's scan slices them off ``[T, ...]``)."""
+    """One vector step's keys (the round's scan slices them off ``[T, ...]``)."""
 
-    act: tuple[jax.Array, ...]  # [S, 2] each seed's exploration key
-    update: tuple[jax.Array, ...]  # [2] the step's update key (split per seed by Group.updates)
+    act: jax.Array  # [M, 2] each member's exploration key
+    update: tuple[
+        jax.Array, ...
+    ]  # per run: [2] the step's update key (split per seed by Learners.update_keys)
 
 
 class RoundKeys(NamedTuple):
-    """One group's per-seed keys of a round, split off each seed's own key."""
+    """Every member's keys of a round, split off each member's own key."""
 
-    reset: jax.Array  # [S] the round's env resets
-    step: jax.Array  # [S] the exploration actions
-    update: jax.Array  # [S] the SAC updates (only the first seed's is used: per-seed keys inside)
+    reset: jax.Array  # [M] the round's env resets
+    step: jax.Array  # [M] the exploration actions
+    update: jax.Array  # [M] the SAC updates (only each run's first seed's is used: per-seed keys inside)
 
 
 def committed(tree: Any) -> Any:
@@ -127,12 +142,15 @@ def sharing_key(configs: Sequence[TrainConfig], mesh: distributed.Mesh | None) -
 
 
 class Program:
-    """The compiled pieces of a run or of a pack of runs: env, groups and the jitted
+    """The compiled pieces of a run or of a pack of runs: env, learners and the jitted
     init/round/eval functions.
 
-    ``Program(configs)`` holds one :class:`~mjx_vcf.program.group.Group` per config; several configs form
-    a *pack* (:func:`~mjx_vcf.program.packing.check_packable`) and every vector step steps all groups'
-    envs as one batch. States, keys and metrics are tuples with one entry per config."""
+    ``Program(configs)`` holds one :class:`~mjx_vcf.program.group.Group` per config (its part) and one
+    :class:`~mjx_vcf.program.group.Learners` for all of them: several configs form a *pack*
+    (:func:`~mjx_vcf.program.packing.check_packable`), whose runs' seeds are the members of one
+    vmapped learner, and every vector step steps all their envs as one batch and runs ONE update
+    scan. States, keys and metrics at the program's boundary are tuples with one entry per config;
+    inside, states are one member-axis tree."""
 
     def __init__(self, configs: Sequence[TrainConfig], mesh: distributed.Mesh | None = None):
         """``mesh``: split the seed axis over these devices (mjx_vcf.program.distributed; None: one device;
@@ -153,13 +171,22 @@ class Program:
         )
         self.horizon = self.env.max_episode_steps  # the task registry's (envs.tasks), as the config's
         # The seed axis of each group: its seeds plus dummies padding it to a multiple of the mesh size.
-        self.groups = tuple(Group(c, self.env, distributed.SeedLayout(tuple(c.seeds), mesh)) for c in configs)
+        layouts = [distributed.SeedLayout(tuple(c.seeds), mesh) for c in configs]
+        starts = np.cumsum([0, *(lay.size for lay in layouts)]).tolist()
+        self.groups = tuple(
+            Group(c, self.env, lay, start) for c, lay, start in zip(configs, layouts, starts, strict=False)
+        )
+        self.learners = Learners(self.groups, self.env)
+        # The runs with end-of-round channels of their own (counterfactuals, host VLM selection).
+        self.channels = {
+            i: Channel(g, self.env) for i, g in enumerate(self.groups) if g.config.cf.on_device or g.host_vlm
+        }
         g0 = self.groups[0]
         self.num_envs = first.num_envs
-        self.updates_per_step = g0.updates_per_step
+        self.updates_per_step = self.learners.updates_per_step
         self.steps_per_round = first.num_envs * self.horizon
         self.warmup_steps = first.warmup_steps
-        self.faults = g0.faults
+        self.faults = self.learners.faults
         self.host_vlm = g0.host_vlm
         if mesh is not None and self.host_vlm:
             raise ConfigError("the host VLM channel does not run on a device mesh yet; leave devices unset")
@@ -193,12 +220,12 @@ class Program:
         return program
 
     def _part(self, tree: Any) -> tuple:
-        """A tree along the joint seed axis -> one per group (inverse of :func:`concat_seeds`)."""
+        """A tree along the member axis -> one per group (inverse of :func:`concat_seeds`)."""
         return split_seeds(tree, [g.n_seeds for g in self.groups])
 
     # -- state ----------------------------------------------------------------------------------
     def _init_states(self, keys: tuple) -> tuple[tuple, Progress]:
-        states = tuple(jax.vmap(g.init_seed)(k) for g, k in zip(self.groups, keys, strict=True))
+        states = self._part(self.learners.init(concat_seeds(list(keys))))
         zero = jnp.int32(0)
         return states, Progress(env_steps=zero, rounds=zero, updates=zero)
 
@@ -210,99 +237,131 @@ class Program:
 
     # -- one vector step ------------------------------------------------------------------------
     def _vector_step(self, rounds: jax.Array, carry: StepCarry, keys: StepKeys) -> tuple[StepCarry, StepOut]:
-        """Every group acts, the joint env batch steps once, and -- after the warm-up, from the
-        second round on (``rounds``: the round's index) -- every group runs its updates."""
-        groups, n_envs = self.groups, self.num_envs
+        """Every member acts, the joint env batch steps once, and -- after the warm-up, from the
+        second round on (``rounds``: the round's index) -- every member runs its updates in one
+        scan."""
+        learners, n_envs = self.learners, self.num_envs
         random_phase = carry.env_steps < self.warmup_steps
-        obs = self.faults.inject("obs", carry.env.obs, carry.env_steps + n_envs)
-        obs_g = self._part(obs)
-        actions_g = [
-            g.actions(s, o, k, random_phase)
-            for g, s, o, k in zip(groups, carry.states, obs_g, keys.act, strict=True)
-        ]
-        next_env = jax.vmap(jax.vmap(self.env.step))(carry.env, concat_seeds(actions_g))
+        members = jnp.arange(learners.n_members)
+        obs = self.faults.inject("obs", carry.env.obs, carry.env_steps + n_envs, members)
+        actions = learners.actions(carry.states, obs, keys.act, random_phase)
+        next_env = jax.vmap(jax.vmap(self.env.step))(carry.env, actions)
         env_steps = carry.env_steps + n_envs
         learn = (~random_phase) & (rounds > 0)
-        new_states, metrics = [], []
-        for g, s, k in zip(groups, carry.states, keys.update, strict=True):
-            s, m = jax.lax.cond(
-                learn,
-                lambda st, g=g, k=k: g.updates(st, k, env_steps),
-                lambda st, g=g: (st, g.metric_zeros()),
-                s,
-            )
-            new_states.append(s)
-            metrics.append(m)
+        states, metrics = jax.lax.cond(
+            learn,
+            lambda st: learners.updates(st, learners.update_keys(keys.update), env_steps),
+            lambda st: (st, learners.metric_zeros()),
+            carry.states,
+        )
         updates = carry.updates + jnp.where(learn, self.updates_per_step, 0)
-        env_g = self._part(carry.env) if any(g.needs_snapshots for g in groups) else (None,) * len(groups)
-        records = tuple(
-            StepRecord(
-                o["observation"],
-                o["achieved_goal"],
-                a,
-                jax.vmap(jax.vmap(self.env.snapshot))(e) if g.needs_snapshots else None,
-            )
-            for g, o, a, e in zip(groups, obs_g, actions_g, env_g, strict=True)
+        snapshots = {
+            i: jax.vmap(jax.vmap(self.env.snapshot))(g.part(carry.env))
+            for i, g in enumerate(self.groups)
+            if g.needs_snapshots
+        }
+        records = StepRecord(obs["observation"], obs["achieved_goal"], actions, snapshots)
+        bad = nonfinite(obs, metrics)
+        return StepCarry(states, next_env, env_steps, updates), StepOut(records, metrics, learn, bad)
+
+    def vector_step_text(self) -> str:
+        """The lowered (StableHLO) text of one learning vector step, traced on abstract states:
+        what structure checks and benchmarks count (e.g. its ``while`` loops: the update scan)."""
+        keys = self.seed_keys()
+        states, progress = jax.eval_shape(self._init_states, keys)
+        states = jax.eval_shape(lambda s: concat_seeds(list(s)), states)
+        env_states = jax.eval_shape(
+            lambda k: jax.vmap(jax.vmap(self.env.reset))(
+                jax.vmap(lambda kk: jax.random.split(kk, self.num_envs))(concat_seeds(list(k)))
+            ),
+            keys,
         )
-        bad = tuple(nonfinite(o, m) for o, m in zip(obs_g, metrics, strict=True))
-        return (
-            StepCarry(tuple(new_states), next_env, env_steps, updates),
-            StepOut(records, tuple(metrics), learn, bad),
-        )
+        act_keys = jax.eval_shape(lambda k: concat_seeds(list(k)), keys)
+        upd_keys: Any = tuple(jax.ShapeDtypeStruct((2,), jnp.uint32) for _ in self.groups)  # abstract keys
+        carry = StepCarry(states, env_states, progress.env_steps, progress.updates)
+        step = jax.jit(functools.partial(self._vector_step, jnp.int32(1)))
+        return step.lower(carry, StepKeys(act_keys, upd_keys)).as_text()
 
     # -- one episode round ----------------------------------------------------------------------
     def _round(
-        self, carry: tuple[tuple, Progress], _: Any
-    ) -> tuple[tuple[tuple, Progress], tuple[RoundOut, ...]]:
-        """Reset every seed's envs, scan the episode's vector steps, end the round of every group."""
+        self, carry: tuple[SeedState, Progress], _: Any
+    ) -> tuple[tuple[SeedState, Progress], tuple[RoundOut, ...]]:
+        """Reset every member's envs, scan the episode's vector steps, end the round of every
+        member, then the per-run channels."""
         states, progress = carry
-        groups, n_envs = self.groups, self.num_envs
+        n_envs = self.num_envs
 
         def split(s: SeedState) -> tuple[SeedState, RoundKeys]:
             k = jax.random.split(s.rng, 4)
             return s.replace(rng=k[0]), RoundKeys(reset=k[1], step=k[2], update=k[3])
 
-        split_g = [jax.vmap(split)(s) for s in states]
-        states = tuple(s for s, _ in split_g)
-        keys_g = [keys for _, keys in split_g]
-        reset_keys = concat_seeds([jax.vmap(lambda k: jax.random.split(k, n_envs))(k.reset) for k in keys_g])
-        env_states = jax.vmap(jax.vmap(self.env.reset))(reset_keys)  # [S, N] (S: every group's seeds)
-        step_keys = tuple(
-            jax.vmap(lambda k: jax.random.split(k, self.horizon))(k.step).swapaxes(0, 1) for k in keys_g
-        )
-        upd_keys = tuple(jax.random.split(k.update[0], self.horizon) for k in keys_g)  # per-seed keys inside
+        states, keys = jax.vmap(split)(states)
+        reset_keys = jax.vmap(lambda k: jax.random.split(k, n_envs))(keys.reset)
+        env_states = jax.vmap(jax.vmap(self.env.reset))(reset_keys)  # [M, N] (M: every run's seeds)
+        step_keys = jax.vmap(lambda k: jax.random.split(k, self.horizon))(keys.step).swapaxes(0, 1)
+        # One key per run and vector step, from the run's first seed (per-seed keys inside).
+        upd_keys = tuple(jax.random.split(keys.update[g.start], self.horizon) for g in self.groups)
         last, steps = jax.lax.scan(
             functools.partial(self._vector_step, progress.rounds),
             StepCarry(states, env_states, progress.env_steps, progress.updates),
             StepKeys(step_keys, upd_keys),
         )
-        ends = [
-            g.end_round(s, r, m, steps.learn, b, f, progress.env_steps)
-            for g, s, r, m, b, f in zip(
-                groups,
-                last.states,
-                steps.records,
-                steps.metrics,
-                steps.bad,
-                self._part(last.env),
-                strict=True,
-            )
-        ]
-        verified = self._verify(ends)
-        finished = [g.finish_round(e, r) for g, e, r in zip(groups, ends, verified, strict=True)]
+        end = self.learners.end_round(
+            last.states, steps.records, steps.metrics, steps.learn, steps.bad, last.env, progress.env_steps
+        )
+        states, proposed = self._channels(end, steps.records.snapshots, last.env)
+        outs = []
+        for i, (g, m, h) in enumerate(
+            zip(self.groups, self._part(end.metrics), self._part(end.health), strict=True)
+        ):
+            m = {k: v for k, v in m.items() if k in g.metric_names}
+            if i not in proposed:  # a run without end-of-round channels
+                outs.append(RoundOut(m, h, None))
+                continue
+            outs.append(RoundOut({**m, **proposed[i].metrics}, h, proposed[i].vlm_out))
         progress = Progress(env_steps=last.env_steps, rounds=progress.rounds + 1, updates=last.updates)
-        return (tuple(s for s, _ in finished), progress), tuple(out for _, out in finished)
+        return (states, progress), tuple(outs)
 
-    def _verify(self, ends: list[RoundEnd]) -> list[VerifyResult | None]:
-        """Every group's verifier candidates rolled out together, one rollout per candidate shape
-        and verifier setting: a pack's oracle and geometric channels share one compiled rollout
-        instead of tracing the physics once each. Per group: its result, or None."""
-        pending = [e.pending for e in ends]
-        results: list[VerifyResult | None] = [None] * len(pending)
+    def _channels(
+        self, end: RoundEnd, snaps: dict[int, Any], final_env: State
+    ) -> tuple[SeedState, dict[int, Proposed]]:
+        """Every channel run's counterfactuals (candidates verified in one rollout) and host
+        selection, on its slice of the member axis; (states, what each channel run proposed, by
+        run index, its replay written back into the states)."""
+        states = end.states
+        proposed: dict[int, Proposed] = {}
+        for i, ch in self.channels.items():
+            g = self.groups[i]
+            snapshots = None
+            if i in snaps:
+                final_snap = jax.vmap(jax.vmap(self.env.snapshot))(g.part(final_env))
+                snapshots = jax.tree.map(
+                    lambda steps, last: jnp.concatenate([episode_major(steps), last[:, :, None]], axis=2),
+                    snaps[i],
+                    final_snap,
+                )
+            proposed[i] = ch.propose(g.part(states.replay), g.part(end.round), snapshots)
+        verified = self._verify({i: p.pending for i, p in proposed.items() if p.pending is not None})
+        replay = states.replay
+        for i, ch in self.channels.items():
+            p, g = proposed[i], self.groups[i]
+            if i in verified:
+                assert p.pending is not None, "only pending candidates are verified"
+                written, post = ch.write_verified(p.replay, p.pending, verified[i])
+                p = proposed[i] = p._replace(replay=written, metrics={**p.metrics, **post})
+            replay = jax.tree.map(
+                lambda full, part, g=g: full.at[g.start : g.stop].set(part), replay, p.replay
+            )
+        return states.replace(replay=replay), proposed
+
+    def _verify(self, pending: dict[int, counterfactual.Candidates]) -> dict[int, VerifyResult]:
+        """Every channel run's verifier candidates rolled out together, one rollout per candidate
+        shape and verifier setting: a pack's oracle and geometric channels share one compiled
+        rollout instead of tracing the physics once each. Per run index: its result."""
+        results: dict[int, VerifyResult] = {}
         buckets: dict[Any, list[int]] = {}
-        for i, (g, p) in enumerate(zip(self.groups, pending, strict=True)):
-            if p is not None:
-                buckets.setdefault((p.seqs.shape[1:], g.config.cf.verifier), []).append(i)
+        for i, p in pending.items():
+            buckets.setdefault((p.seqs.shape[1:], self.groups[i].config.cf.verifier), []).append(i)
         for (_, vc), members in buckets.items():
             closed = any(self.groups[i].config.cf.proposer == "oracle" for i in members)
 
@@ -321,23 +380,23 @@ class Program:
         self, states: tuple, progress: Progress, n_rounds: int
     ) -> tuple[tuple, Progress, tuple[RoundOut, ...]]:
         """``n_rounds`` rounds; per group what its rounds yielded, ``[n_rounds, S, ...]`` (real
-        seeds only)."""
-        (states, progress), outs = jax.lax.scan(self._round, (tuple(states), progress), None, length=n_rounds)
+        seeds only). The runs' states join on the member axis once per chunk, not per vector step."""
+        joint: SeedState = concat_seeds(list(states))
+        (joint, progress), outs = jax.lax.scan(self._round, (joint, progress), None, length=n_rounds)
         outs = tuple(g.layout.real(o, axis=1) for g, o in zip(self.groups, outs, strict=True))
-        return states, progress, outs
+        return self._part(joint), progress, outs
 
     # -- evaluation -----------------------------------------------------------------------------
     def _evaluate(self, states: tuple, keys: tuple, n_episodes: int) -> tuple:
         """Per group: (success rate [S], mean return [S]) of the deterministic policy on fresh
-        episodes."""
+        episodes, every member's policy in one call."""
         reset_keys = concat_seeds([jax.vmap(lambda k: jax.random.split(k, n_episodes))(k) for k in keys])
-        env_states = jax.vmap(jax.vmap(self.env.reset))(reset_keys)  # [S, E]
+        env_states = jax.vmap(jax.vmap(self.env.reset))(reset_keys)  # [M, E]
+        # The policies' parts only: joining the replays would copy them for nothing.
+        policies = concat_seeds([s.replace(replay=None) for s in states])
 
         def body(es, _):
-            obs_g = self._part(es.obs)
-            a = concat_seeds(
-                [g.greedy_actions(s, o) for g, s, o in zip(self.groups, states, obs_g, strict=True)]
-            )
+            a = self.learners.greedy_actions(policies, es.obs)
             es = jax.vmap(jax.vmap(self.env.step))(es, a)
             return es, es.reward
 

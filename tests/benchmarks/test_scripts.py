@@ -45,13 +45,13 @@ def test_documented_fig1_units_name_runnable_cells():
         with open(os.path.join(ROOT, path)) as f:
             texts.append(f.read())
     units = re.findall(r"FIG1_ONLY=(\S+)", texts[0])
-    assert len(units) >= 4
+    assert len(units) >= 3
     for unit in units:
         pairs = dict(kv.split("=", 1) for kv in unit.split(",") if kv.startswith("env="))
         methods = [kv.split("=", 1)[1] for kv in unit.split(",") if kv.startswith("method=")]
         assert len(pairs) == 1 and methods, unit
         assert {(pairs["env"], m) for m in methods} <= runnable, unit
-    # The spec's own order: units 1-4 name every FetchSlide cell exactly once.
-    listed = re.findall(r"\d+\. env=(\w+),method=([\w+-]+),method=([\w+-]+)", texts[1])
-    named = [(env, m) for env, *ms in listed for m in ms]
-    assert len(named) == len(set(named)) and {m for _, m in named} == {m for _, m in runnable}
+    # The spec's own order: one unit (one pack) per env, together naming every runnable cell once.
+    listed = re.findall(r"\d+\. env=(\w+),((?:method=[\w+-]+,?)+)", texts[1])
+    named = [(env, m.split("=", 1)[1]) for env, ms in listed for m in ms.rstrip(",").split(",")]
+    assert len(named) == len(set(named)) and set(named) == runnable

@@ -45,6 +45,7 @@ HAND_WRITTEN = {
         "tensorboard",
         "progress",
     },
+    "learner_shape": {"replay_capacity"},  # and, in SACConfig, hidden and batch_size
     "resume_may_change": {"total_steps", "progress", "tensorboard", "keep_checkpoints", "threads", "devices"},
     "unhashed": {"out_dir", "progress", "tensorboard", "keep_checkpoints", "devices", "threads"},
 }
@@ -59,11 +60,12 @@ def test_each_role_lists_the_fields_the_hand_written_list_held():
 def test_the_modules_read_their_lists_from_the_roles():
     from mjx_vcf.cli import RESUME_MAY_CHANGE
     from mjx_vcf.experiments.grid.layout import UNHASHED
-    from mjx_vcf.program.packing import PER_GROUP_FIELDS
+    from mjx_vcf.program.packing import PER_GROUP_FIELDS, SHAPE_FIELDS
     from mjx_vcf.program.program import HOST_ONLY_FIELDS
 
     assert set(HOST_ONLY_FIELDS) == HAND_WRITTEN["host_only"]
     assert set(PER_GROUP_FIELDS) == HAND_WRITTEN["per_group"]
+    assert SHAPE_FIELDS == ("replay_capacity", "sac.hidden", "sac.batch_size")
     assert set(RESUME_MAY_CHANGE) == HAND_WRITTEN["resume_may_change"]
     assert set(UNHASHED) == HAND_WRITTEN["unhashed"]
 

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from mjx_vcf.config.train import ConfigError, TrainConfig
+from tests.runs import EVAL_ATOL, PRIORITISED_RTOL, assert_rows_close, tiny_config, tiny_method_config
 from tests.runs import eval_rows as _eval_rows
-from tests.runs import tiny_config, tiny_method_config
 from tests.runs import train_rows as _train_rows
 
 
@@ -79,7 +79,7 @@ def test_packed_checkpoints_are_single_run_checkpoints(tiny_run, tmp_path):
     )
     Trainer.packed([her400, per400], [her_dir, per_dir]).run()
     Trainer(dataclasses.replace(her400, total_steps=600), her_dir).run(resume=True)
-    assert _eval_rows(her_dir) == _eval_rows(tiny_run[0])
+    assert_rows_close(_eval_rows(her_dir), _eval_rows(tiny_run[0]), atol=EVAL_ATOL)
     her600, per600 = (
         dataclasses.replace(her400, total_steps=600),
         dataclasses.replace(per400, total_steps=600),
@@ -87,10 +87,11 @@ def test_packed_checkpoints_are_single_run_checkpoints(tiny_run, tmp_path):
     Trainer.packed([her600, per600], [her_dir, per_dir]).run(resume=True)
     per_alone = str(tmp_path / "per_alone")
     Trainer(dataclasses.replace(per600, out_dir=per_alone), per_alone).run()
-    assert _eval_rows(per_dir) == _eval_rows(per_alone) and len(_eval_rows(per_dir)[0][1]) == 1
-    assert _train_rows(per_dir) == _train_rows(per_alone)
-    assert _eval_rows(her_dir) == _eval_rows(tiny_run[0])
-    assert _train_rows(her_dir) == _train_rows(tiny_run[0])
+    assert len(_eval_rows(per_dir)[0][1]) == 1
+    assert_rows_close(_eval_rows(per_dir), _eval_rows(per_alone), PRIORITISED_RTOL, atol=EVAL_ATOL)
+    assert_rows_close(_train_rows(per_dir), _train_rows(per_alone), PRIORITISED_RTOL)
+    assert_rows_close(_eval_rows(her_dir), _eval_rows(tiny_run[0]), atol=EVAL_ATOL)
+    assert_rows_close(_train_rows(her_dir), _train_rows(tiny_run[0]))
 
 
 def test_unpackable_runs_are_refused_clearly(tmp_path):

@@ -12,6 +12,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from mjx_vcf.config.her import HERConfig
@@ -29,20 +30,34 @@ class TransitionBatch:
     goal_step: jax.Array  # [B] int32, the achieved-goal index the goal came from (-1: original)
 
 
+@struct.dataclass
+class HERParams:
+    """A learner's relabelling as data (scalars; a learner axis when vmapped): strategy 'none' is
+    a relabel probability of 0, so learners with and without HER share one code path."""
+
+    relabel_probability: jax.Array  # 1 - 1/(1+k), 0 for 'none'
+    final: jax.Array  # bool: the episode's last achieved goal instead of a future one
+
+    @classmethod
+    def of(cls, config: HERConfig) -> HERParams:
+        return cls(np.float32(config.relabel_probability), np.bool_(config.strategy == "final"))
+
+
+def _params(config: HERConfig | HERParams) -> HERParams:
+    return HERParams.of(config) if isinstance(config, HERConfig) else config
+
+
 def sample_goal_steps(
-    rng: jax.Array, t: jax.Array, horizon: int, config: HERConfig
+    rng: jax.Array, t: jax.Array, horizon: int, config: HERConfig | HERParams
 ) -> tuple[jax.Array, jax.Array]:
     """Which achieved-goal index (in [t+1, T]) replaces the goal, and where relabelling applies."""
+    hp = _params(config)
     k_p, k_f = jax.random.split(rng)
-    relabel = jax.random.uniform(k_p, t.shape) < config.relabel_probability
-    if config.strategy == "future":
-        # Uniform over the achieved goals of the steps after t: indices t+1 .. T of the T+1 array.
-        offset = jax.random.uniform(k_f, t.shape) * (horizon - t)
-        goal_step = t + 1 + jnp.floor(offset).astype(jnp.int32)
-        goal_step = jnp.minimum(goal_step, horizon)
-    else:
-        goal_step = jnp.full_like(t, horizon)
-    return relabel, goal_step
+    relabel = jax.random.uniform(k_p, t.shape) < hp.relabel_probability
+    # 'future': uniform over the achieved goals of the steps after t, indices t+1 .. T of the T+1 array.
+    offset = jax.random.uniform(k_f, t.shape) * (horizon - t)
+    future = jnp.minimum(t + 1 + jnp.floor(offset).astype(jnp.int32), horizon)
+    return relabel, jnp.where(hp.final, jnp.full_like(t, horizon), future)
 
 
 def make_batch(
@@ -51,7 +66,7 @@ def make_batch(
     ep: jax.Array,
     t: jax.Array,
     compute_reward: Callable[[jax.Array, jax.Array], jax.Array],
-    config: HERConfig,
+    config: HERConfig | HERParams,
 ) -> TransitionBatch:
     """Gather transitions (ep, t) and relabel their goals per ``config``."""
     horizon = state.horizon

@@ -247,11 +247,8 @@ def test_ring_overwrite_resets_priorities_boosts_and_scores():
         after = np.asarray(sum_tree.all_leaves(state.priority.tree))
         max_p = float(state.priority.max_priority)
         fresh = after[: 3 * T]
-        if name == "semantic":
-            np.testing.assert_allclose(fresh, max_p)  # p * w_sem with w_sem = 1 in every channel
-        else:
-            np.testing.assert_allclose(fresh[:, :2], max_p)
-            np.testing.assert_allclose(fresh[:, 2], config.vlm_floor / T)
+        np.testing.assert_allclose(fresh[:, :4], max_p)  # p * w_sem with w_sem = 1, and p
+        np.testing.assert_allclose(fresh[:, 4], config.vlm_floor / T)  # the VLM mass: the floor
         np.testing.assert_array_equal(after[3 * T :], before[3 * T :])
         assert float(sum_tree.consistency_error(state.priority.tree)) == 0.0
 
@@ -385,15 +382,28 @@ def test_schedules():
     assert float(per.mix_at(0, dataclasses.replace(config, vlm_mix_steps=0))) == 0.5
 
 
-def test_uniform_kind_is_the_plain_buffer():
+def test_uniform_kind_draws_the_plain_buffer_and_never_reprioritises():
+    """A uniform learner keeps the priority layout every learner has (so learners of every kind
+    stack), but draws ``buffer.sample_uniform``'s transitions with weight 1 and no update writes
+    its tree -- whether its params are bound alone or sit among prioritised ones."""
     config = SamplerConfig()
     state = empty_state(config)
-    assert state.priority is None
     state, slots, _ = buffer.add(state, episodes(3))
-    assert sampling.on_insert(state, slots, config) is state
-    ep, t, w = sample(state, jax.random.key(0), BATCH, 0, config)
+    state = sampling.on_insert(state, slots, config)
+    key = jax.random.key(0)
+    ep, t, w = sample(state, key, BATCH, 0, config)
+    ep_u, t_u = buffer.sample_uniform(state, key, BATCH)
+    np.testing.assert_array_equal(np.asarray(ep), np.asarray(ep_u))
+    np.testing.assert_array_equal(np.asarray(t), np.asarray(t_u))
     assert (np.asarray(ep) < 3).all() and (np.asarray(w) == 1).all()
-    assert sampling.update(state, ep, t, jnp.ones(BATCH), config) is state
+    assert sampling.update(state, ep, t, jnp.ones(BATCH), config) is state  # statically nothing to do
+    every_draw = sampling.Branches()  # as inside a pack with prioritised learners
+    ep_all, _, w_all = sampling.sample(state, key, BATCH, 0, config, every_draw)
+    np.testing.assert_array_equal(np.asarray(ep_all), np.asarray(ep_u))
+    assert (np.asarray(w_all) == 1).all()
+    new = sampling.update(state, ep, t, 5 * jnp.ones(BATCH), config, branches=every_draw)
+    np.testing.assert_array_equal(np.asarray(new.priority.tree.nodes), np.asarray(state.priority.tree.nodes))
+    assert int(sampling.rejected_td(jnp.full((BATCH,), jnp.nan), config)) == 0
 
 
 # --- Appendix B, eq. (2): the under-correction's bias ---------------------------------------------
