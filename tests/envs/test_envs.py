@@ -120,11 +120,14 @@ def test_xla_cpu_defaults_respect_the_users_flags():
     assert use_cpu_defaults(environ, "0.10.2") and environ["XLA_FLAGS"] == f"--xla_dump_to=/tmp/x {FLAG}"
     assert not use_cpu_defaults(environ, "0.10.2")  # already there: added once
     mine = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
-    assert not use_cpu_defaults(mine, "0.10.2") and mine["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
+    assert use_cpu_defaults(mine, "0.10.2")  # the user's choice stays; only the other option is added
+    assert mine["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true --xla_cpu_experimental_ynn_fusion_type="
+    both = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true --xla_cpu_experimental_ynn_fusion_type=reduce"}
+    assert not use_cpu_defaults(both, "0.10.2") and "=reduce" in both["XLA_FLAGS"]
     empty: dict[str, str] = {}
     assert use_cpu_defaults(empty, "0.10.2") and empty["XLA_FLAGS"] == FLAG
     # A jaxlib it was not measured on may not know the flag (XLA aborts on unknown flags).
     other: dict[str, str] = {}
     assert not use_cpu_defaults(other, "0.11.2") and "XLA_FLAGS" not in other
-    # This test process: conftest imports envs before JAX starts, so the flag is in force here.
+    # This test process: conftest imports envs before JAX starts, so the flags are in force here.
     assert FLAG in os.environ.get("XLA_FLAGS", "") or not use_cpu_defaults({}, None)
