@@ -4,7 +4,7 @@
 
 For each method alone, then for all of them packed (mjx_vcf.program.program.Program of several configs:
 one physics batch for every method's envs and one vmapped learner for their seeds; the lone runs'
-numbers up to float32 rounding drift), it compiles the
+numbers bit for bit on CPU, tests/program/test_pack_equality.py), it compiles the
 training and evaluation programs (timed) and times warm-up and learning rounds (train_bench's
 ``time_rounds``). It prints the compile time and round time of the set run method by method vs
 packed. On the GPU, compiles dominate a short grid and small batches leave the device idle:

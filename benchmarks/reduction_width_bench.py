@@ -31,6 +31,9 @@ MEMBERS = (1, 2, 3, 4, 6, 8, 16, 24)
 SETTINGS = {
     "package": None,  # envs/xla_cpu.py's defaults
     "ynn_on": "--xla_cpu_use_fusion_emitters=false --xla_cpu_experimental_ynn_fusion_type=reduce",
+    # the test processes' setting (tests/conftest.py): LLVM at -O1
+    "llvm_o1": "--xla_cpu_use_fusion_emitters=false --xla_cpu_experimental_ynn_fusion_type= "
+    "--xla_backend_optimization_level=1",
 }
 
 
@@ -55,9 +58,19 @@ def _ops() -> dict[str, tuple[Any, tuple[tuple[int, ...], ...]]]:
         "mean of a per-sample loss [256]": (lambda x: jnp.mean(x), ((256,),)),
         "sum over actions [256,4]": (lambda x: jnp.sum(x, axis=-1), ((256, 4),)),
         "tanh [256,256]": (jnp.tanh, ((256, 256),)),
+        "exp, log1p, softplus [32,4]": (
+            lambda x: jnp.exp(x) + jnp.log1p(jnp.abs(x)) + jax.nn.softplus(x),
+            ((32, 4),),
+        ),
+        "matmul [32,32]x[32,32]": (lambda x, w: x @ w, ((32, 32), (32, 32))),
+        "mean of a per-sample loss [32]": (lambda x: jnp.mean(x), ((32,),)),
         "critic loss and gradient (31->256->256->1, batch 256)": (
             critic_grad,
             ((31, 256), (256, 256), (256, 1), (256, 31), (256,)),
+        ),
+        "critic loss and gradient (13->32->32->1, batch 32)": (
+            critic_grad,
+            ((13, 32), (32, 32), (32, 1), (32, 13), (32,)),
         ),
     }
 
@@ -96,7 +109,7 @@ def measure() -> dict[str, Any]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--settings", default="package,ynn_on", help="comma list of package, ynn_on, current")
+    parser.add_argument("--settings", default="package,ynn_on,llvm_o1", help="comma list of package, ynn_on, llvm_o1, current")
     parser.add_argument("--out", default=None, help="folder for reduction_width_<backend>.json")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()

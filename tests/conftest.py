@@ -10,7 +10,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # The tests' programs are tiny and compile-bound: LLVM at -O1 instead of XLA's default -O3 builds
 # them faster (the tiny training run's setup 19.9 s -> 11.8 s, 2026-12-18) and they run long
 # enough either way. Test processes only (and the training subprocesses they start); a user's runs
-# keep XLA's default. A level set in XLA_FLAGS wins.
+# keep XLA's default. Under -O1 a reduction over a non-minor axis rounds differently with the width of
+# a vmapped axis (benchmarks/reduction_width_bench.py), so a pack member is only close to its single run
+# here; tests/program/test_pack_equality.py trains under XLA's default to show bit-equality. A level set in XLA_FLAGS wins.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=1".strip()
 

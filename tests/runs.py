@@ -72,28 +72,22 @@ def train_rows(run_dir: str) -> list[tuple]:
     ]
 
 
-PACK_RTOL = 1e-4
-"""How far a priority-free pack member's logged numbers may lie from its single run's (relative;
-:func:`assert_rows_close`)."""
-PRIORITISED_RTOL = 0.25
-"""The same for prioritised members, whose draws turn rounding differences into other samples."""
-EVAL_ATOL = 2.0
-"""How far an evaluation's mean return (env steps of reward -1 per episode) may lie."""
+PACK_RTOL = 1e-5
+"""How far a pack member's logged numbers may lie from its single run's in the test processes
+(relative and absolute; :func:`assert_rows_close`)."""
 
 
-def assert_rows_close(
-    got: list[tuple], want: list[tuple], rtol: float = PACK_RTOL, atol: float | None = None
-) -> None:
-    """Rows of (env step, per-seed values...) equal in their steps and close in their values: a
-    pack's runs are one vmapped learner over more members than a single run's, XLA rounds a wider
-    batched matmul differently in the last bit (6e-8 after 100 updates on this CPU), and
-    prioritised draws and the physics carry such differences on (tests/program/test_pack_equality.py
-    measures the drift)."""
+def assert_rows_close(got: list[tuple], want: list[tuple], rtol: float = PACK_RTOL) -> None:
+    """Rows of (env step, per-seed values...) equal in their steps and close in their values. With
+    XLA's default LLVM optimisation a pack member is bit-equal to its single run
+    (tests/program/test_pack_equality.py trains in a subprocess to show it); the test processes
+    compile at -O1 (tests/conftest.py), under which a member of a wider vmapped learner may round
+    a loss in the last bit (1e-7 relative over these short runs, 2-core CPU, 2026-12-24)."""
     assert [r[0] for r in got] == [r[0] for r in want]
     for g, w in zip(got, want, strict=True):
         for a, b in zip(g[1:], w[1:], strict=True):
             np.testing.assert_allclose(
-                np.asarray(a), np.asarray(b), rtol=rtol, atol=rtol if atol is None else atol
+                np.asarray(a), np.asarray(b), rtol=rtol, atol=rtol
             )
 
 

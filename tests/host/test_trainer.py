@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from mjx_vcf.config.train import ConfigError, TrainConfig
-from tests.runs import EVAL_ATOL, PRIORITISED_RTOL, assert_rows_close, tiny_config, tiny_method_config
+from tests.runs import assert_rows_close, tiny_config, tiny_method_config
 from tests.runs import eval_rows as _eval_rows
 from tests.runs import train_rows as _train_rows
 
@@ -69,7 +69,10 @@ def test_checkpoint_resume_reproduces_the_uninterrupted_run(tiny_run, tmp_path):
 def test_packed_checkpoints_are_single_run_checkpoints(tiny_run, tmp_path):
     """A pack stopped at 400 steps: one of its runs resumes alone, then the pack resumes from the
     newest round both runs have (the lone run is already further) -- and every number equals the
-    uninterrupted single runs'."""
+    uninterrupted pack's, bit for bit. Against the single runs they are equal up to the test
+    processes' LLVM -O1 rounding (``assert_rows_close``; bit for bit under XLA's default, as
+    tests/program/test_pack_equality.py shows), which PER's draws would amplify, so the PER run is
+    compared with the uninterrupted pack only."""
     from mjx_vcf.host.trainer import Trainer
 
     her_dir, per_dir = str(tmp_path / "her"), str(tmp_path / "per")
@@ -79,18 +82,23 @@ def test_packed_checkpoints_are_single_run_checkpoints(tiny_run, tmp_path):
     )
     Trainer.packed([her400, per400], [her_dir, per_dir]).run()
     Trainer(dataclasses.replace(her400, total_steps=600), her_dir).run(resume=True)
-    assert_rows_close(_eval_rows(her_dir), _eval_rows(tiny_run[0]), atol=EVAL_ATOL)
+    assert_rows_close(_eval_rows(her_dir), _eval_rows(tiny_run[0]))
     her600, per600 = (
         dataclasses.replace(her400, total_steps=600),
         dataclasses.replace(per400, total_steps=600),
     )
     Trainer.packed([her600, per600], [her_dir, per_dir]).run(resume=True)
-    per_alone = str(tmp_path / "per_alone")
-    Trainer(dataclasses.replace(per600, out_dir=per_alone), per_alone).run()
+    whole = {m: str(tmp_path / f"{m}_whole") for m in ("her", "per")}
+    Trainer.packed(
+        [dataclasses.replace(her600, out_dir=whole["her"]), dataclasses.replace(per600, out_dir=whole["per"])],
+        [whole["her"], whole["per"]],
+    ).run()
     assert len(_eval_rows(per_dir)[0][1]) == 1
-    assert_rows_close(_eval_rows(per_dir), _eval_rows(per_alone), PRIORITISED_RTOL, atol=EVAL_ATOL)
-    assert_rows_close(_train_rows(per_dir), _train_rows(per_alone), PRIORITISED_RTOL)
-    assert_rows_close(_eval_rows(her_dir), _eval_rows(tiny_run[0]), atol=EVAL_ATOL)
+    assert _eval_rows(per_dir) == _eval_rows(whole["per"])
+    assert _train_rows(per_dir) == _train_rows(whole["per"])
+    assert _eval_rows(her_dir) == _eval_rows(whole["her"])
+    assert _train_rows(her_dir) == _train_rows(whole["her"])
+    assert_rows_close(_eval_rows(her_dir), _eval_rows(tiny_run[0]))
     assert_rows_close(_train_rows(her_dir), _train_rows(tiny_run[0]))
 
 

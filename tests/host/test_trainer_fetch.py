@@ -10,10 +10,7 @@ import os
 import pytest
 
 from tests.runs import (
-    EVAL_ATOL,
     FETCH_ENV,
-    PACK_RTOL,
-    PRIORITISED_RTOL,
     assert_rows_close,
     tiny_config,
     tiny_method_config,
@@ -81,12 +78,11 @@ def test_packed_runs_equal_their_single_runs(packed_runs):
     configs, single, packed, summaries = packed_runs
     assert [s["method"] for s in summaries] == list(configs)
     for m in configs:
-        rtol = PACK_RTOL if m == "her" else PRIORITISED_RTOL
-        assert_rows_close(_eval_rows(packed[m]), _eval_rows(single[m]), rtol, atol=EVAL_ATOL)
-        assert_rows_close(_train_rows(packed[m]), _train_rows(single[m]), rtol)
+        assert_rows_close(_eval_rows(packed[m]), _eval_rows(single[m]))
+        assert_rows_close(_train_rows(packed[m]), _train_rows(single[m]))
         with open(os.path.join(packed[m], "summary.json")) as f:
             assert json.load(f)["packed_with"] == list(configs)
     for m in ("oracle-cf", "geometric-cf"):
         rows = _cf_rows(packed[m])
-        assert [r[0] for r in rows] == [r[0] for r in _cf_rows(single[m])], m
+        assert rows == _cf_rows(single[m]), m
         assert sum(sum(r[1]) for r in rows) > 0, f"{m} proposed nothing: the shared rollout went untested"

@@ -1,17 +1,17 @@
 """A pack of every method of Figure 1 that runs on device (and a learning-rate sweep) is one
-vmapped learner; each of its runs logs what it logs alone, seed for seed, up to float32 rounding.
+vmapped learner; each of its runs logs what it logs alone, seed for seed, bit for bit.
 
 CPU, C MuJoCo backend, tiny sizes (FetchReach, 2 envs x 2 seeds, 32x32 nets, 400 env steps: two
 evaluations, the second after a round of updates). One pack of ten runs -- the eight methods and two
 more learning rates of ``her`` (the default is the third) -- against the ten single runs.
 
-Not bit for bit: a single run is bit-identical to the program before packs were one learner, but
-XLA rounds the batched matmuls of a wider member axis differently in the last bit (6e-8 in the
-critic after 100 updates), and prioritised draws turn such differences into another sampled
-transition now and then (a stratum boundary), so the runs drift apart: measured on the 2-core CPU
-(2026-12-19), logged numbers within 1e-5 relative for the priority-free runs at the default
-learning rate (6e-3 at 3e-3), up to 9e-2 for the prioritised ones, evaluation returns within 0.75 of a step per episode, success rates equal. The
-bounds below hold those with a margin; the records, their steps and every count must be equal.
+Bit for bit: the members of a pack are one vmapped learner whose member axis is as wide as the
+pack, and on XLA:CPU every reduction is XLA's own loop once its YNNPACK library fusions are off
+(``envs/xla_cpu.py``; with them on, the same member's sums took another kernel at 4 or 16 members
+and its critic drifted from the single run by 6e-8 after 100 updates, which prioritised draws turned
+into other samples: ``benchmarks/reduction_width_bench.py``). So every logged number that does not
+measure time, eval.csv and the summary's final success are equal, not close (with XLA's default
+LLVM optimisation: see :func:`pack_and_singles`).
 """
 
 from __future__ import annotations
@@ -20,20 +20,23 @@ import csv
 import dataclasses
 import json
 import os
+import subprocess
+import sys
 
 import pytest
 
 from mjx_vcf.config.train import TrainConfig
-from tests.runs import tiny_method_config
+from tests.runs import FETCH_ENV, tiny_method_config
 
 METHODS = ("uniform", "per", "her", "her+per", "semantic-per", "vlm-rb", "oracle-cf", "geometric-cf")
 LEARNING_RATES = (1e-3, 3e-3)  # with the default 3e-4 of the 'her' run: a 3-value sweep
-TIMING = {"chunk_seconds", "sps", "pack_sps", "wall_s", "compile_s", "startup_s"}
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+TIMING = {"time", "chunk_seconds", "sps", "pack_sps", "wall_s", "compile_s", "startup_s"}
 
 
 def configs(root: str) -> dict[str, TrainConfig]:
     out = {
-        m: tiny_method_config(m, os.path.join(root, m), {"cf.forks_per_round": 2}, total_steps=400)
+        m: tiny_method_config(m, os.path.join(root, m), {"cf.forks_per_round": 2}, env=FETCH_ENV, total_steps=400)
         for m in METHODS
     }
     for lr in LEARNING_RATES:
@@ -63,17 +66,32 @@ def logged(run_dir: str) -> dict:
     return {"records": records, "eval_csv": rows, "final_success": summary["final_success"]}
 
 
-@pytest.fixture(scope="module")
-def pack_and_singles(tmp_path_factory):
+def train_all(root: str) -> None:
+    """The pack of every run, then each run alone, under ``root`` (``pack/``, ``single/``)."""
     from mjx_vcf.host.trainer import Trainer
 
-    root = str(tmp_path_factory.mktemp("pack_equality"))
     packed = configs(os.path.join(root, "pack"))
     Trainer.packed(list(packed.values()), [c.out_dir for c in packed.values()]).run()
-    single = configs(os.path.join(root, "single"))
-    for c in single.values():
+    for c in configs(os.path.join(root, "single")).values():
         Trainer(c, c.out_dir).run()
-    return packed, single
+
+
+LLVM_O1 = "--xla_backend_optimization_level=1"
+"""The test processes' compile setting (tests/conftest.py), which a user's run does not have."""
+
+
+@pytest.fixture(scope="module")
+def pack_and_singles(tmp_path_factory):
+    """The runs train in a subprocess with XLA's default LLVM optimisation, as a user's run does:
+    under the test processes' -O1 the non-prioritised members of this 20-learner pack logged
+    losses that differ from their single runs' in the last bit (1.5e-7 relative at most on the
+    2-core CPU, 2026-12-24; evaluations and the prioritised members were equal), so the equality
+    holds for the setting users train with, not for every LLVM setting."""
+    root = str(tmp_path_factory.mktemp("pack_equality"))
+    env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "").replace(LLVM_O1, "").strip()}
+    code = f"import envs; from tests.program.test_pack_equality import train_all; train_all({root!r})"
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, check=True)
+    return configs(os.path.join(root, "pack")), configs(os.path.join(root, "single"))
 
 
 def max_difference(got, want) -> float:
@@ -91,32 +109,13 @@ def max_difference(got, want) -> float:
     return 0.0
 
 
-LOSS_RTOL = {"uniform": 1e-4, "her": 1e-4}
-"""Per run, how far its logged numbers may lie from its single run's (relative); others: 0.25."""
-RETURN_ATOL = 2.0
-"""How far an evaluation's mean return (in env steps of reward -1 per episode) may lie."""
-
-
-def eval_rows(logs: dict) -> list[tuple]:
-    return [
-        (r["env_steps"], r["seed"], float(r["success_rate"]), float(r["mean_return"]))
-        for r in logs["eval_csv"]
-    ]
-
-
 @pytest.mark.parametrize("name", [*METHODS, *(f"her-lr{lr:g}" for lr in LEARNING_RATES)])
 def test_every_run_of_the_pack_logs_its_single_runs_numbers(pack_and_singles, name):
     packed, single = pack_and_singles
     got, want = logged(packed[name].out_dir), logged(single[name].out_dir)
-    g_eval, w_eval = eval_rows(got), eval_rows(want)
-    assert [r[:2] for r in g_eval] == [r[:2] for r in w_eval], name
-    assert max(abs(g[2] - w[2]) for g, w in zip(g_eval, w_eval, strict=True)) <= 0.25, (
-        name
-    )  # one episode of 4
-    assert max(abs(g[3] - w[3]) for g, w in zip(g_eval, w_eval, strict=True)) <= RETURN_ATOL, name
     diff = max_difference(got["records"], want["records"])
     print(f"{name}: largest relative difference from its single run {diff:.2e}")
-    assert diff <= LOSS_RTOL.get(name, 0.25), name
+    assert got == want, name
     learned = [r for r in got["records"] if r.get("learning") and any(r["learning"])]
     assert learned, f"{name}: no update happened, the comparison saw no learning"
 

@@ -17,7 +17,6 @@ from mjx_vcf.cli import main
 from mjx_vcf.experiments.grid import workers as workers_mod
 from mjx_vcf.experiments.report import stats as stats_mod
 from mjx_vcf.host import runlog
-from tests.runs import EVAL_ATOL, PRIORITISED_RTOL, assert_rows_close
 from tests.runs import TINY_GRID as TINY
 from tests.runs import eval_rows as _eval_rows
 from tests.runs import write_grid_spec as _write_spec
@@ -99,9 +98,8 @@ def test_parallel_workers_reproduce_the_sequential_grid(tiny_grid, tmp_path, cap
 
 
 def test_packed_grid_reproduces_the_cell_by_cell_grid(tiny_grid, tmp_path, capsys):
-    """--pack trains each env's runnable cells as one packed program: every cell's numbers are
-    the cell-by-cell grid's up to the drift of a wider learner (tests/program/test_pack_equality.py),
-    each cell keeps its own run directory and records who it was packed
+    """--pack trains each env's runnable cells as one packed program: every cell's numbers equal
+    the cell-by-cell grid's, each cell keeps its own run directory and records who it was packed
     with. (A pack in a --jobs worker: the SIGTERM test below.)"""
     spec, out = tiny_grid
     packed = str(tmp_path / "packed")
@@ -109,8 +107,7 @@ def test_packed_grid_reproduces_the_cell_by_cell_grid(tiny_grid, tmp_path, capsy
     assert capsys.readouterr().out.count("packed with 1 more") == 2
     for method in ("her", "per"):
         run_dir = os.path.join(packed, "cells", "ToyReach", method)
-        cell_dir = os.path.join(out, "cells", "ToyReach", method)
-        assert_rows_close(_eval_rows(run_dir), _eval_rows(cell_dir), PRIORITISED_RTOL, atol=EVAL_ATOL)
+        assert _eval_rows(run_dir) == _eval_rows(os.path.join(out, "cells", "ToyReach", method)), method
         runs = json.loads(_read(os.path.join(run_dir, "grid_runs.json")))
         assert [r["outcome"] for r in runs] == ["done"]
         assert runs[0]["packed_with"] == ["ToyReach/her", "ToyReach/per"]
@@ -121,8 +118,7 @@ def test_packed_grid_reproduces_the_cell_by_cell_grid(tiny_grid, tmp_path, capsy
 def test_sigterm_stops_the_workers_and_a_relaunch_resumes(tiny_grid, tmp_path):
     """A `timeout` around `grid --jobs` must not orphan its workers (an orphan keeps training and
     races the next launch for its run directory): SIGTERM stops every worker before the grid
-    exits, and a relaunch finishes the cells with the sequential run's numbers (up to a pack's
-    drift) -- the first
+    exits, and a relaunch finishes the cells with the sequential run's numbers -- the first
     launch with one worker per cell, the relaunch with both cells packed in one worker."""
     import re
     import signal
@@ -155,7 +151,7 @@ def test_sigterm_stops_the_workers_and_a_relaunch_resumes(tiny_grid, tmp_path):
     for method in ("her", "per"):
         seq_dir = os.path.join(out, "cells", "ToyReach", method)
         run_dir = os.path.join(par, "cells", "ToyReach", method)
-        assert_rows_close(_eval_rows(run_dir), _eval_rows(seq_dir), PRIORITISED_RTOL, atol=EVAL_ATOL)
+        assert _eval_rows(run_dir) == _eval_rows(seq_dir), method
         runs = json.loads(_read(os.path.join(run_dir, "grid_runs.json")))
         assert runs[-1]["outcome"] == "done"
         assert runs[-1]["packed_with"] == ["ToyReach/her", "ToyReach/per"]
