@@ -12,15 +12,35 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import importlib.metadata
 from typing import Any
 
 AUTO = "auto"
-"""Pick a backend from the JAX platform: :data:`AUTO_ON_ACCELERATOR` on a GPU/TPU, else
-:data:`AUTO_ON_CPU`."""
+"""Pick a backend from the JAX platform and what is installed: :data:`AUTO_ON_CUDA` on an NVIDIA
+GPU where warp-lang :data:`WARP_VERSION` is installed, :data:`AUTO_ON_ACCELERATOR` on any other
+GPU/TPU, :data:`AUTO_ON_CPU` on a CPU. Why warp first on a GPU: on an NVIDIA H200 (2026-12-24) its
+FetchPush env stepped 61,064 env-steps/s at batch 1,536 (the 3 seeds x 512 envs training batch)
+against MJX-JAX's 5,933 (10.3x, measured back to back on one host) with the same scripted success
+as C MuJoCo (benchmarks/results/h200_2026-12-24/)."""
+AUTO_ON_CUDA = "warp"
 AUTO_ON_ACCELERATOR = "mjx"
 AUTO_ON_CPU = "mujoco"
 ACCELERATOR_PLATFORMS = ("gpu", "cuda", "rocm", "tpu")
 """``jax.default_backend()`` values that count as an accelerator for :data:`AUTO`."""
+CUDA_PLATFORMS = ("gpu", "cuda")
+"""The platforms MuJoCo Warp's CUDA kernels run on (jaxlib's CUDA build reports ``gpu``)."""
+WARP_VERSION = "1.14.0"
+"""The warp-lang MJX 3.11's Warp FFI works with (1.19 removed a symbol it imports): the ``warp``
+extra pins it, and :data:`AUTO` only picks warp when this version is installed."""
+
+
+def warp_installed() -> bool:
+    """True where warp-lang :data:`WARP_VERSION` is installed (read from its metadata: nothing is
+    imported)."""
+    try:
+        return importlib.metadata.version("warp-lang") == WARP_VERSION
+    except importlib.metadata.PackageNotFoundError:
+        return False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,10 +130,18 @@ def resolve(name: str, platform: str) -> Backend:
     """The backend ``name`` selects on JAX platform ``platform`` (``jax.default_backend()``);
     ValueError for a name that is not :func:`choices`."""
     if name == AUTO:
-        name = AUTO_ON_ACCELERATOR if platform in ACCELERATOR_PLATFORMS else AUTO_ON_CPU
+        name = auto_choice(platform, warp_installed())
     if name not in BACKENDS:
         raise ValueError(unknown(name))
     return BACKENDS[name]
+
+
+def auto_choice(platform: str, warp: bool) -> str:
+    """The backend :data:`AUTO` names on JAX platform ``platform``, ``warp``: whether warp-lang
+    :data:`WARP_VERSION` is installed."""
+    if platform in CUDA_PLATFORMS and warp:
+        return AUTO_ON_CUDA
+    return AUTO_ON_ACCELERATOR if platform in ACCELERATOR_PLATFORMS else AUTO_ON_CPU
 
 
 def with_original_collision() -> tuple[str, ...]:

@@ -82,7 +82,8 @@ class EnvConfig:
     backend: str = "auto"
     """A name of :data:`envs.backends.BACKENDS` -- 'mjx' (MJX's JAX implementation, on device),
     'warp' (MJX's MuJoCo Warp implementation, on device; needs warp-lang), 'mujoco' (C MuJoCo host
-    callback) -- or 'auto' (mjx on GPU/TPU, else mujoco)."""
+    callback) -- or 'auto' (warp on an NVIDIA GPU where warp-lang 1.14.0 is installed, else mjx on
+    GPU/TPU, else mujoco: envs.backends.AUTO)."""
     collision: CollisionModel = "trimmed"
     """'trimmed' (every backend) or 'original' (gymnasium's XML, mujoco backend only)."""
     solver_iterations: int | None = None

@@ -300,8 +300,8 @@ class FetchVectorEnv(_FetchGymBase, VectorEnv):
 
     Episodes are truncated after ``max_episode_steps`` (50, passed by ``make_vec`` from the
     registration), never terminated. Rewards come back float64 and flags bool, as
-    ``SyncVectorEnv`` batches them. The default ``backend="auto"`` picks MJX on a GPU/TPU and C
-    MuJoCo otherwise; the other arguments are :class:`FetchGymEnv`'s.
+    ``SyncVectorEnv`` batches them. The default ``backend="auto"`` picks as :data:`envs.backends.AUTO`
+    says (warp or MJX on a GPU, C MuJoCo on a CPU); the other arguments are :class:`FetchGymEnv`'s.
     """
 
     metadata: ClassVar[dict[str, Any]] = {**_METADATA, "autoreset_mode": AutoresetMode.NEXT_STEP}

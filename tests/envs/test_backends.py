@@ -25,7 +25,13 @@ def test_each_backend_names_its_physics_class_and_its_arguments(name):
 
 
 def test_auto_and_unknown_names():
-    assert backends.resolve("auto", "gpu").name == "mjx"
+    # warp on an NVIDIA GPU where its pinned warp-lang is installed, else MJX-JAX on any accelerator
+    assert backends.auto_choice("gpu", warp=True) == "warp"
+    assert backends.auto_choice("gpu", warp=False) == "mjx"
+    assert backends.auto_choice("tpu", warp=True) == "mjx"
+    assert backends.auto_choice("rocm", warp=True) == "mjx"
+    assert backends.auto_choice("cpu", warp=True) == "mujoco"
+    assert backends.resolve("auto", "gpu").name == ("warp" if backends.warp_installed() else "mjx")
     assert backends.resolve("auto", "tpu").name == "mjx"
     assert backends.resolve("auto", "cpu").name == "mujoco"
     assert backends.resolve("warp", "cpu").name == "warp"
