@@ -98,7 +98,9 @@ def measure() -> dict[str, Any]:
             per_count.append({"members": m, "bit_equal": diff == 0.0, "max_abs_difference": diff})
         first_change = next((r["members"] for r in per_count if not r["bit_equal"]), None)
         rows.append({"op": name, "first_member_count_that_changes_bits": first_change, "counts": per_count})
-        print(f"[width] {name}: {'bit-equal at every count' if first_change is None else f'changes at {first_change} members'}")
+        print(
+            f"[width] {name}: {'bit-equal at every count' if first_change is None else f'changes at {first_change} members'}"
+        )
     return {
         "backend": jax.default_backend(),
         "device": str(jax.devices()[0].device_kind),
@@ -109,7 +111,9 @@ def measure() -> dict[str, Any]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--settings", default="package,ynn_on,llvm_o1", help="comma list of package, ynn_on, llvm_o1, current")
+    parser.add_argument(
+        "--settings", default="package,ynn_on,llvm_o1", help="comma list of package, ynn_on, llvm_o1, current"
+    )
     parser.add_argument("--out", default=None, help="folder for reduction_width_<backend>.json")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -126,12 +130,20 @@ def main() -> None:
         if SETTINGS[setting] is not None:
             env["XLA_FLAGS"] = SETTINGS[setting]
         env["JAX_PLATFORMS"] = "cpu"
-        print(f"[width] setting {setting}: XLA_FLAGS={env.get('XLA_FLAGS', '(package defaults)')}", flush=True)
+        print(
+            f"[width] setting {setting}: XLA_FLAGS={env.get('XLA_FLAGS', '(package defaults)')}", flush=True
+        )
         proc = subprocess.run(
-            [sys.executable, os.path.abspath(__file__), "--child"], env=env, capture_output=True, text=True, check=True
+            [sys.executable, os.path.abspath(__file__), "--child"],
+            env=env,
+            capture_output=True,
+            text=True,
+            check=True,
         )
         print("\n".join(line for line in proc.stdout.splitlines() if line.startswith("[width]")))
-        results[setting] = json.loads(next(line[5:] for line in proc.stdout.splitlines() if line.startswith("JSON ")))
+        results[setting] = json.loads(
+            next(line[5:] for line in proc.stdout.splitlines() if line.startswith("JSON "))
+        )
     record = {"date": time.strftime("%Y-%m-%d"), "members": list(MEMBERS), "results": results}
     if args.out:
         os.makedirs(args.out, exist_ok=True)

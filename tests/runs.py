@@ -86,9 +86,7 @@ def assert_rows_close(got: list[tuple], want: list[tuple], rtol: float = PACK_RT
     assert [r[0] for r in got] == [r[0] for r in want]
     for g, w in zip(got, want, strict=True):
         for a, b in zip(g[1:], w[1:], strict=True):
-            np.testing.assert_allclose(
-                np.asarray(a), np.asarray(b), rtol=rtol, atol=rtol
-            )
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=rtol, atol=rtol)
 
 
 def cf_rows(run_dir: str) -> list[tuple]:

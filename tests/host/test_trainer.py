@@ -90,7 +90,10 @@ def test_packed_checkpoints_are_single_run_checkpoints(tiny_run, tmp_path):
     Trainer.packed([her600, per600], [her_dir, per_dir]).run(resume=True)
     whole = {m: str(tmp_path / f"{m}_whole") for m in ("her", "per")}
     Trainer.packed(
-        [dataclasses.replace(her600, out_dir=whole["her"]), dataclasses.replace(per600, out_dir=whole["per"])],
+        [
+            dataclasses.replace(her600, out_dir=whole["her"]),
+            dataclasses.replace(per600, out_dir=whole["per"]),
+        ],
         [whole["her"], whole["per"]],
     ).run()
     assert len(_eval_rows(per_dir)[0][1]) == 1

@@ -36,7 +36,9 @@ TIMING = {"time", "chunk_seconds", "sps", "pack_sps", "wall_s", "compile_s", "st
 
 def configs(root: str) -> dict[str, TrainConfig]:
     out = {
-        m: tiny_method_config(m, os.path.join(root, m), {"cf.forks_per_round": 2}, env=FETCH_ENV, total_steps=400)
+        m: tiny_method_config(
+            m, os.path.join(root, m), {"cf.forks_per_round": 2}, env=FETCH_ENV, total_steps=400
+        )
         for m in METHODS
     }
     for lr in LEARNING_RATES:
