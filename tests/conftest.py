@@ -66,6 +66,7 @@ SLOW_MODULES = frozenset(
         "tests/host/test_trainer_fetch.py",
         "tests/host/test_vlm_channel.py",
         "tests/experiments/grid/test_grid.py",
+        "tests/experiments/grid/test_sweep.py",
         "tests/program/test_distributed.py",
         "tests/program/test_pack_equality.py",
         "tests/program/test_pack_faults.py",

@@ -129,7 +129,12 @@ def _add_grid(subparsers: Any) -> None:
     )
     g.add_argument("spec", help="grid YAML, e.g. experiments/fig1.yaml")
     g.add_argument("--out", help="output directory (default results/<grid name>)")
-    g.add_argument("--only", action="append", metavar="KEY=VALUE,...", help="e.g. method=her,env=FetchSlide")
+    g.add_argument(
+        "--only",
+        action="append",
+        metavar="KEY=VALUE,...",
+        help="e.g. method=her,env=FetchSlide; id=ENV/LABEL names one cell",
+    )
     g.add_argument("--dry-run", action="store_true", help="list the cells and their status; train nothing")
     g.add_argument("--vlm-provider", help="anthropic | openai-compatible | replay | geometric | oracle")
     g.add_argument("--vlm-model", help="model id for the VLM cells")

@@ -47,6 +47,13 @@ class NoCheckpointError(RuntimeError):
     """The run directory holds no readable checkpoint."""
 
 
+STATE_LAYOUT = 2
+"""The layout of the training state this version saves (``meta.json``'s ``state_layout``; absent:
+1). 2: a pack's seeds are members of one vmapped learner, whose sampler and replay state carry
+per-member parameters and fields that layout 1 did not have. A checkpoint of another layout is
+refused before it is read (:func:`refuse_foreign`)."""
+
+
 class ForeignCheckpoint(UserError):
     """A checkpoint saved by another config than the run's: refused by name, never deleted."""
 
@@ -126,10 +133,18 @@ def read_meta(path: str) -> dict[str, Any] | None:
 def refuse_foreign(run_dir: str, config: dict[str, Any], may_differ: frozenset[str]) -> None:
     """Raise :class:`ForeignCheckpoint` if a complete checkpoint of ``run_dir`` was saved with a
     config that differs from ``config`` in a field outside ``may_differ``; the message names the
-    fields (checkpoint's value -> run's). Damaged metadata is :func:`restore_latest`'s to judge."""
+    fields (checkpoint's value -> run's), or one saved with another :data:`STATE_LAYOUT`. Damaged
+    metadata is :func:`restore_latest`'s to judge."""
     for step in reversed(steps(run_dir)):
         path = _path(run_dir, step)
         meta = read_meta(path) if is_complete(path) else None
+        layout = meta.get("state_layout", 1) if meta is not None else STATE_LAYOUT
+        if layout != STATE_LAYOUT:
+            raise ForeignCheckpoint(
+                f"{path} was saved by another version of mjx-vcf (training-state layout {layout}; this "
+                f"version reads layout {STATE_LAYOUT}); it is kept. Resume it with the version that saved "
+                f"it, or move {os.path.join(run_dir, CHECKPOINT_DIR)} away to start this run afresh"
+            )
         saved = meta.get("config") if meta is not None else None
         if not isinstance(saved, dict):
             continue
@@ -266,7 +281,12 @@ def save(run_dir: str, step: int, tree: Any, meta: dict[str, Any], keep: int = 2
         mngr.wait_until_finished()
     mngr.close()
     faults.checkpoint_phase("commit", step, root)
-    meta = {**meta, "checksums": fingerprint(tree), "files": file_checksums(path)}
+    meta = {
+        **meta,
+        "state_layout": STATE_LAYOUT,
+        "checksums": fingerprint(tree),
+        "files": file_checksums(path),
+    }
     meta["meta_crc32"] = _meta_crc(meta)
     with open(os.path.join(path, "meta.json.tmp"), "w") as f:
         json.dump(meta, f)

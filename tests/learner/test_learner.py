@@ -162,7 +162,7 @@ def test_sac_losses_match_hand_computation():
         weight=jnp.asarray(rng.uniform(0.2, 1.0, b), jnp.float32),
     )
     key = jax.random.key(9)
-    loss, _ = sac.critic_loss(state.critic_params, nets, state, batch, key, cfg)
+    loss, _ = sac.critic_loss(state.critic_params, nets, state, batch, key, sac.SACParams.of(cfg, 2))
     # By hand: sample a' from the actor at x', target = r + gamma (min Q'(x', a') - alpha log pi(a'|x')).
     mean, log_std = nets.actor.apply(state.actor_params, batch.next_x)
     a2, logp2 = sample_action(mean, log_std, key)

@@ -33,11 +33,14 @@ def child_env(platform: str | None = "cpu", **extra: str) -> dict[str, str]:
 
 
 FAST_COMPILE = {
-    "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+    "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=1").strip()
 }
-"""Child env for CPU runs that are compared only with each other: LLVM at -O0 compiles the tiny
-training program in about two thirds of the time. It changes float results in the last bits, so
-a run and its reference must both use it (or both not)."""
+"""Child env for CPU runs that are compared only with each other: LLVM at -O1, as in the test
+processes (tests/conftest.py). It changes float results in the last bits, so a run and its
+reference must both use it (or both not). Not -O0: there a fault plan's extra ops (MJX_VCF_FAULT,
+even one that never fires) changed the rounding of a FetchReach run's losses by round 4 (2-core
+CPU, 2026-12-24), so a faulted launch no longer reproduced its reference; -O1 and XLA's default
+reproduce it bit for bit."""
 
 
 def write_run_config(run_dir: Path, config: TrainConfig) -> None:

@@ -55,6 +55,28 @@ def test_a_checkpoint_of_another_config_is_refused_and_kept(field, reference_run
     assert _files(run_dir) == before, "every checkpoint file is kept as it was"
 
 
+@pytest.mark.parametrize("layout", [None, 1])
+def test_a_checkpoint_of_another_state_layout_is_refused_and_kept(layout, reference_run, tmp_path, capsys):
+    """A checkpoint saved before a pack's seeds became one vmapped learner (layout 1; its
+    meta.json has no ``state_layout``) is refused by `train --resume` and `eval` before it is read,
+    with one line naming both layouts, and kept."""
+    ref_dir, _ = reference_run
+    run_dir = tmp_path / "run"
+    _foreign_run(ref_dir, run_dir, rel_config(run_dir))
+    for path in (run_dir / checkpoint.CHECKPOINT_DIR).iterdir():
+        meta = json.loads((path / checkpoint.META_FILE).read_text())
+        assert meta["state_layout"] == checkpoint.STATE_LAYOUT
+        meta.pop("state_layout") if layout is None else meta.update(state_layout=layout)
+        meta["meta_crc32"] = checkpoint._meta_crc(meta)  # an intact meta.json of the older version
+        (path / checkpoint.META_FILE).write_text(json.dumps(meta))
+    before = _files(run_dir)
+    for argv in (["train", "--resume", str(run_dir)], ["eval", str(run_dir)]):
+        assert_one_line_user_error(
+            argv, "training-state layout 1; this version reads layout 2", capsys, limit_s=60
+        )
+    assert _files(run_dir) == before, "every checkpoint file is kept as it was"
+
+
 def test_host_only_fields_may_differ(reference_run, tmp_path):
     """total_steps, eval_every, out_dir (and the other host-only fields) change no number of the
     checkpoint: no refusal."""

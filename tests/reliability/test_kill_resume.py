@@ -88,7 +88,19 @@ def test_kills_divergence_and_resumes_reproduce_the_uninterrupted_run(tmp_path, 
     logged = last_logged_step(run_dir)
     assert logged == 400  # the round with the NaN was neither logged nor saved
     step, tree, _ = checkpoint.restore_latest(str(run_dir), _abstract(config))
-    assert step == 4 and all(np.isfinite(x).all() for x in jax.tree.leaves(tree) if x.dtype.kind == "f")
+    assert step == 4
+    # Nothing poisoned was saved: no NaN anywhere, and nothing non-finite but the sum tree's min
+    # channels, which hold +inf for empty leaves by design (learner/replay/sum_tree.py).
+    floats = [
+        (jax.tree_util.keystr(p), x)
+        for p, x in jax.tree_util.tree_leaves_with_path(tree)
+        if x.dtype.kind == "f"
+    ]
+    assert not any(np.isnan(x).any() for _, x in floats)
+    assert [p for p, x in floats if not np.isfinite(x).all()] in (
+        [],
+        ["['states'].replay.priority.tree.nodes"],
+    )
 
     # 3. Resumed from the kept checkpoint (the fault gone); killed while orbax writes checkpoint
     #    6, leaving a partial temporary directory.

@@ -1,8 +1,8 @@
 """A grid's plan: every (method, env) cell of a spec with its trainer config built, the
 ``--only`` selection, the ``--shard`` split, and the plan written to ``grid.json``.
 
-A cell owns one run directory (``cells/<env>/<method>``) whose config hash says exactly what it
-trains. A cell that needs a VLM is planned with the reason it cannot run when no usable provider
+A cell owns one run directory (``cells/<env>/<method>``; a sweep's cells
+``cells/<env>/<method>~<field>=<value>...``) whose config hash says exactly what it trains. A cell that needs a VLM is planned with the reason it cannot run when no usable provider
 is configured, and is never filled with a stand-in; an explicitly configured stand-in provider
 ('geometric', 'oracle') runs, labelled ``method [provider=name]``.
 """
@@ -10,6 +10,7 @@ is configured, and is never filled with a stand-in; an explicitly configured sta
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
 from collections.abc import Iterable, Sequence
 from typing import Any
@@ -21,9 +22,11 @@ from mjx_vcf.config.train import TrainConfig
 from mjx_vcf.config.vlm import PROVIDERS
 from mjx_vcf.errors import ConfigError, UserError
 from mjx_vcf.experiments.grid.layout import CELLS_DIR, GRID_FILE, NOT_RUN_VLM, CellStatus, config_hash
-from mjx_vcf.experiments.grid.spec import GridSpec, format_steps
+from mjx_vcf.experiments.grid.spec import GridSpec, format_steps, sweep_label
 from mjx_vcf.host.runlog import write_json_atomic
 
+ONLY_KEYS = ("method", "env", "id")
+"""The cell attributes ``--only`` filters on."""
 STAND_IN_PROVIDERS = ("geometric", "oracle")
 """Offline rules in the VLM slot: they may run when asked for explicitly, never as a VLM result."""
 
@@ -73,6 +76,8 @@ class Cell:
     config_hash: str
     seeds: tuple[int, ...]
     eval_episodes: int
+    sweep: tuple[tuple[str, Any], ...] = ()
+    """This cell's point of the spec's ``sweep`` ((dotted field, value) pairs; empty: no sweep)."""
     config: Any = dataclasses.field(repr=False, compare=False, default=None)
 
     @property
@@ -87,81 +92,89 @@ class Cell:
         d = dataclasses.asdict(self)
         d.pop("config")
         d["seeds"] = list(self.seeds)
+        d["sweep"] = dict(self.sweep)
         return d
 
 
 def plan(spec: GridSpec) -> list[Cell]:
-    """Every cell of ``spec``, env-major, with its config built and (if runnable) validated."""
+    """Every cell of ``spec``, env-major (then method, then sweep point), with its config built and
+    (if runnable) validated. A sweep point's values are applied after ``overrides`` and
+    ``method_overrides``."""
     cells = []
-    for env in spec.envs:
-        for method in spec.methods:
-            horizon = spec.horizon(method, env)
-            overrides = {
-                "env": env,
-                "total_steps": horizon,
-                "seeds": spec.seeds,
-                **spec.overrides,
-                **spec.method_overrides.get(method, {}),
-            }
-            where = f"cell {env}/{method}"
+    for env, method, point in itertools.product(spec.envs, spec.methods, spec.sweep_points()):
+        horizon = spec.horizon(method, env)
+        overrides = {
+            "env": env,
+            "total_steps": horizon,
+            "seeds": spec.seeds,
+            **spec.overrides,
+            **spec.method_overrides.get(method, {}),
+            **point,
+        }
+        where = f"cell {env}/{method}" + (f" [{sweep_label(point)}]" if point else "")
+        try:
+            config = TrainConfig.for_method(method, **overrides)
+            vlm_cell = needs_vlm(config)
+            if vlm_cell and spec.vlm:
+                vlm_ov = {f"vlm.{k}": v for k, v in spec.vlm.items()}
+                # An explicit vlm.* override of this method (or of all cells) wins over `vlm:`.
+                vlm_ov.update({k: v for k, v in overrides.items() if k.startswith("vlm.")})
+                config = apply_overrides(config, vlm_ov)
+        except ConfigError as e:
+            raise ConfigError(f"{where}: {e}") from None
+        provider, model = (config.vlm.provider, config.vlm.model) if vlm_cell else (None, None)
+        reason = ""
+        if vlm_cell:
+            if provider is not None and provider not in PROVIDERS:
+                raise ConfigError(
+                    f"{where}: vlm.provider {provider!r} unknown; valid: {', '.join(PROVIDERS)}"
+                )
+            why = vlm_unavailable(config.vlm)
+            reason = f"{NOT_RUN_VLM} ({why})" if why else ""
+        if not reason:
             try:
-                config = TrainConfig.for_method(method, **overrides)
-                vlm_cell = needs_vlm(config)
-                if vlm_cell and spec.vlm:
-                    vlm_ov = {f"vlm.{k}": v for k, v in spec.vlm.items()}
-                    # An explicit vlm.* override of this method (or of all cells) wins over `vlm:`.
-                    vlm_ov.update({k: v for k, v in overrides.items() if k.startswith("vlm.")})
-                    config = apply_overrides(config, vlm_ov)
+                config.validate()
             except ConfigError as e:
                 raise ConfigError(f"{where}: {e}") from None
-            provider, model = (config.vlm.provider, config.vlm.model) if vlm_cell else (None, None)
-            reason = ""
-            if vlm_cell:
-                if provider is not None and provider not in PROVIDERS:
-                    raise ConfigError(
-                        f"{where}: vlm.provider {provider!r} unknown; valid: {', '.join(PROVIDERS)}"
-                    )
-                why = vlm_unavailable(config.vlm)
-                reason = f"{NOT_RUN_VLM} ({why})" if why else ""
-            if not reason:
-                try:
-                    config.validate()
-                except ConfigError as e:
-                    raise ConfigError(f"{where}: {e}") from None
-            label = f"{method} [provider={provider}]" if vlm_cell and provider else method
-            leaf = f"{method}@{provider}" if vlm_cell and provider else method
-            cells.append(
-                Cell(
-                    index=len(cells),
-                    env=env,
-                    method=method,
-                    horizon=horizon,
-                    dir=os.path.join(CELLS_DIR, env, leaf),
-                    label=label,
-                    needs_vlm=vlm_cell,
-                    provider=provider,
-                    model=model,
-                    stand_in=vlm_cell and provider in STAND_IN_PROVIDERS,
-                    reason=reason,
-                    config_hash=config_hash(config.to_dict()),
-                    seeds=tuple(config.seeds),
-                    eval_episodes=config.eval_episodes,
-                    config=config,
-                )
+        label = f"{method} [provider={provider}]" if vlm_cell and provider else method
+        leaf = f"{method}@{provider}" if vlm_cell and provider else method
+        if point:
+            label += f" [{sweep_label(point)}]"
+            leaf += "".join(f"~{part}" for part in sweep_label(point).split(" "))
+        cells.append(
+            Cell(
+                index=len(cells),
+                env=env,
+                method=method,
+                horizon=horizon,
+                dir=os.path.join(CELLS_DIR, env, leaf),
+                label=label,
+                needs_vlm=vlm_cell,
+                provider=provider,
+                model=model,
+                stand_in=vlm_cell and provider in STAND_IN_PROVIDERS,
+                reason=reason,
+                config_hash=config_hash(config.to_dict()),
+                seeds=tuple(config.seeds),
+                eval_episodes=config.eval_episodes,
+                sweep=tuple(point.items()),
+                config=config,
             )
+        )
     return cells
 
 
 def select(cells: Sequence[Cell], only: Iterable[str] = ()) -> list[Cell]:
     """Cells matching every ``--only`` filter: ``method=her,env=FetchSlide`` (a key given twice
-    accepts either value: ``method=her,method=per``)."""
+    accepts either value: ``method=her,method=per``); ``id=ENV/LABEL`` names one cell exactly
+    (a sweep's cells share their method and env: ``id=FetchPush/her [sac.actor_lr=0.001]``)."""
     wanted: dict[str, set[str]] = {}
     for item in only:
         for part in item.split(","):
             key, sep, value = part.partition("=")
             key, value = key.strip(), value.strip()
-            if not sep or key not in ("method", "env") or not value:
-                raise UserError(f"--only expects method=NAME and/or env=NAME, got {part!r}")
+            if not sep or key not in ONLY_KEYS or not value:
+                raise UserError(f"--only expects method=NAME, env=NAME and/or id=ENV/LABEL, got {part!r}")
             wanted.setdefault(key, set()).add(value)
     for key, values in wanted.items():
         known = {getattr(c, key) for c in cells}

@@ -8,6 +8,7 @@ The schema is in experiments/README.md. Step counts may be written ``500_000``, 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
 import re
 from collections.abc import Callable, Mapping
@@ -33,6 +34,7 @@ _SPEC_KEYS = {
     "backend": backends.help_text(),
     "overrides": "trainer overrides for every cell (dotted keys or nested maps)",
     "method_overrides": "{method: overrides} applied after 'overrides'",
+    "sweep": "{field: [values]}: every cell once per combination of values (dotted keys or nested maps)",
     "vlm": "vlm.* settings applied to the cells that need a VLM (provider, model, base_url, ...)",
     "reference": "paper reference numbers (default: paper_reference.yaml beside the spec)",
     "table1": "{probe_dirs: [...], contrast: [ROW_A, ROW_B]} for the Table-1 report",
@@ -90,6 +92,8 @@ class GridSpec:
     horizons: Mapping[str, Mapping[str, int]] = dataclasses.field(default_factory=dict)
     overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     method_overrides: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
+    sweep: tuple[tuple[str, tuple[Any, ...]], ...] = ()
+    """(dotted field, its values) pairs: each (method, env) cell is trained once per combination."""
     vlm: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     description: str = ""
     note: str = ""
@@ -102,6 +106,47 @@ class GridSpec:
     def horizon(self, method: str, env: str) -> int:
         per_method = self.horizons.get(method, {})
         return per_method.get(env, per_method.get("default", self.total_steps))
+
+    def sweep_points(self) -> list[dict[str, Any]]:
+        """Every combination of the swept values, in the spec's order (``[{}]`` without a sweep)."""
+        keys = [k for k, _ in self.sweep]
+        return [
+            dict(zip(keys, combo, strict=True)) for combo in itertools.product(*(v for _, v in self.sweep))
+        ]
+
+
+def sweep_label(point: Mapping[str, Any]) -> str:
+    """A sweep point as cells and tables show it: ``sac.actor_lr=0.001 sac.tau=0.01`` (no commas:
+    ``--only`` splits on them)."""
+    return " ".join(f"{k}={_value_text(v)}" for k, v in point.items())
+
+
+def _value_text(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, (list, tuple)):
+        return "x".join(_value_text(v) for v in value)
+    return str(value)
+
+
+SWEEP_FIXED = ("env", "method", "seeds", "total_steps", "out_dir")
+"""Keys a sweep may not vary: the grid's own axes and bookkeeping."""
+
+
+def _sweep(value: Any, problems: list[str]) -> tuple[tuple[str, tuple[Any, ...]], ...]:
+    out = []
+    for key, values in flatten(_mapping(value, "sweep")).items():
+        if key in SWEEP_FIXED:
+            problems.append(f"sweep: {key!r} is one of the grid's own keys, not a sweep field")
+        elif not isinstance(values, list) or not values:
+            problems.append(f"sweep.{key}: expected a non-empty list of values, got {values!r}")
+        elif len({repr(v) for v in values}) != len(values):
+            problems.append(f"sweep.{key}: duplicate values in {values}")
+        elif len({_value_text(v) for v in values}) != len(values):
+            problems.append(f"sweep.{key}: values {values} print alike, so their cells would share a name")
+        else:
+            out.append((key, tuple(values)))
+    return tuple(out)
 
 
 def _str_list(value: Any, name: str) -> tuple[str, ...]:
@@ -190,6 +235,7 @@ def spec_from_dict(
         method_overrides[method] = flatten(
             checked(_mapping, value, f"method_overrides.{method}", fallback={})
         )
+    sweep = checked(_sweep, data.get("sweep"), problems, fallback=())
     base = flatten(checked(_mapping, data.get("overrides"), "overrides", fallback={}))
     for key in ("num_envs", "backend"):
         if data.get(key) is not None:
@@ -225,6 +271,7 @@ def spec_from_dict(
         horizons=horizons,
         overrides=base,
         method_overrides=method_overrides,
+        sweep=sweep,
         vlm=vlm_settings,
         description=str(data.get("description") or "").strip(),
         note=str(data.get("note") or "").strip(),

@@ -215,9 +215,10 @@ def _drive_workers(
 
 def worker_command(unit: Sequence[Cell], out_dir: str, worker_args: Sequence[str], pack: bool) -> list[str]:
     """The command line of the worker that trains ``unit`` (one cell, or a pack of one env's cells)
-    into ``out_dir``: ``mjx-vcf grid SPEC ... --only method=M,...,env=E``, which resumes and records
-    exactly as a sequential run does. ``worker_args`` starts with the spec path."""
-    only = ",".join([*(f"method={c.method}" for c in unit), f"env={unit[0].env}"])
+    into ``out_dir``: ``mjx-vcf grid SPEC ... --only id=ENV/LABEL,...``, which resumes and records
+    exactly as a sequential run does. ``worker_args`` starts with the spec path. Cells are named by
+    id, not method and env: the cells of a sweep share both."""
+    only = ",".join(f"id={c.id}" for c in unit)
     return [
         sys.executable, "-m", "mjx_vcf.cli", "grid", *worker_args, "--out", out_dir,
         "--only", only, "--no-report", "--quiet", *(["--pack"] if pack else []),

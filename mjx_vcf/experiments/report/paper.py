@@ -25,7 +25,11 @@ from mjx_vcf.experiments.report.stats import (
 
 
 def _find(results: Sequence[CellResult], method: str, env: str) -> list[CellResult]:
-    return [r for r in results if r.cell["method"] == method and r.cell["env"] == env]
+    """The cells of ``method`` on ``env`` at the method's own settings: a sweep's cells (another
+    learning rate, ...) are not the method the paper reports."""
+    return [
+        r for r in results if r.cell["method"] == method and r.cell["env"] == env and not r.cell.get("sweep")
+    ]
 
 
 def _cells_stats(per_cell: Sequence[Sequence[float]]) -> SeedStats:
