@@ -113,7 +113,33 @@ def resolve_backend(backend: str) -> str:
     return backends.resolve(backend, jax.default_backend()).name
 
 
-class FetchEnv:
+class GoalEnv:
+    """What every goal-conditioned env here (:class:`FetchEnv`, ``envs.toy.ToyReachEnv``) reads off its
+    task: the gymnasium-compatible name, sizes and the sparse reward."""
+
+    task: TaskSpec
+
+    @property
+    def name(self) -> str:
+        return self.task.name
+
+    @property
+    def observation_size(self) -> int:
+        return self.task.observation_size
+
+    @property
+    def max_episode_steps(self) -> int:
+        return self.task.max_episode_steps
+
+    def compute_reward(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array:
+        """Sparse reward -(d > threshold) in {-1, 0}; broadcasts over leading axes."""
+        return sparse_reward(achieved_goal, desired_goal, self.task.distance_threshold)
+
+    def is_success(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array:
+        return goal_reached(achieved_goal, desired_goal, self.task.distance_threshold)
+
+
+class FetchEnv(GoalEnv):
     """A Fetch task as pure functions over :class:`State`.
 
     >>> env = FetchEnv(EnvConfig(task="FetchPush", backend="mujoco"))
@@ -166,26 +192,6 @@ class FetchEnv:
         self.dt = float(model.opt.timestep * self.task.n_substeps)
         self._initial_gripper_xpos = jnp.asarray(self.setup.initial_gripper_xpos, jnp.float32)
         self._height_offset = jnp.float32(self.setup.height_offset)
-
-    # -- gymnasium-compatible pieces ------------------------------------------------------------
-    @property
-    def name(self) -> str:
-        return self.task.name
-
-    @property
-    def observation_size(self) -> int:
-        return self.task.observation_size
-
-    @property
-    def max_episode_steps(self) -> int:
-        return self.task.max_episode_steps
-
-    def compute_reward(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array:
-        """Sparse reward -(d > threshold) in {-1, 0}; broadcasts over leading axes."""
-        return sparse_reward(achieved_goal, desired_goal, self.task.distance_threshold)
-
-    def is_success(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array:
-        return goal_reached(achieved_goal, desired_goal, self.task.distance_threshold)
 
     # -- observation ----------------------------------------------------------------------------
     def observe(self, sensors: Sensors, goal: jax.Array) -> dict[str, jax.Array]:

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs.base import State, goal_reached, sparse_reward
+from envs.base import GoalEnv, State
 from envs.tasks import TOY_TASKS, TaskSpec
 
 INITIAL_GRIPPER_XPOS = (1.3419, 0.7491, 0.5556)
@@ -81,7 +81,7 @@ class ToyPointMass:
         return snapshot
 
 
-class ToyReachEnv:
+class ToyReachEnv(GoalEnv):
     """ToyReach as pure functions over :class:`envs.base.State` (``physics`` a :class:`ToyPhysics`).
 
     >>> env = ToyReachEnv()
@@ -98,25 +98,6 @@ class ToyReachEnv:
         self.task: TaskSpec = TOY_TASKS[config.task]
         self.physics = ToyPointMass()
         self.dt = DT
-
-    @property
-    def name(self) -> str:
-        return self.task.name
-
-    @property
-    def observation_size(self) -> int:
-        return self.task.observation_size
-
-    @property
-    def max_episode_steps(self) -> int:
-        return self.task.max_episode_steps
-
-    def compute_reward(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array:
-        """Sparse reward -(d > threshold) in {-1, 0}; broadcasts over leading axes."""
-        return sparse_reward(achieved_goal, desired_goal, self.task.distance_threshold)
-
-    def is_success(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array:
-        return goal_reached(achieved_goal, desired_goal, self.task.distance_threshold)
 
     def observe(self, physics: ToyPhysics, goal: jax.Array) -> dict[str, jax.Array]:
         """FetchReach's layout: grip_pos [3], finger qpos [2], grip_velp * dt [3], finger qvel [2]."""

@@ -35,7 +35,7 @@ from tests.runs import FETCH_ENV, TINY_GRID
 TINY = {**TINY_GRID, "envs": [FETCH_ENV]}
 """The tiny grid on the Fetch task, as these cases were written for."""
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
 SPEC = {
     **TINY,
