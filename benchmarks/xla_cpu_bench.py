@@ -1,6 +1,11 @@
-"""XLA:CPU's fusion emitters on and off: compile time and call time of the CPU programs we run.
+"""XLA:CPU settings on and off: compile time and call time of the CPU programs we run.
 
     python benchmarks/xla_cpu_bench.py --tasks FetchReach,FetchPush --batches 2,64 --out benchmarks/results
+    python benchmarks/xla_cpu_bench.py --compare ynn --tasks FetchReach,FetchPush --batches 2,16
+
+``--compare emitters`` (the default) times XLA:CPU's fusion emitters on against off; ``--compare
+ynn`` its YNNPACK library reductions on against off (the emitters off in both), what the package's
+bit-equal packs cost (``envs/xla_cpu.py``).
 
 The option ``--xla_cpu_use_fusion_emitters`` is read when JAX starts its CPU backend, so each
 setting runs in a fresh child process (this script with ``--child``). Per task and batch it times
@@ -23,9 +28,16 @@ from typing import Any
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 SETTINGS = {
-    "emitters_on": "--xla_cpu_use_fusion_emitters=true",
-    "emitters_off": "--xla_cpu_use_fusion_emitters=false",
+    "emitters_on": "--xla_cpu_use_fusion_emitters=true --xla_cpu_experimental_ynn_fusion_type=",
+    "emitters_off": "--xla_cpu_use_fusion_emitters=false --xla_cpu_experimental_ynn_fusion_type=",
+    "ynn_on": "--xla_cpu_use_fusion_emitters=false --xla_cpu_experimental_ynn_fusion_type=reduce",
+    "ynn_off": "--xla_cpu_use_fusion_emitters=false --xla_cpu_experimental_ynn_fusion_type=",
 }
+COMPARISONS = {
+    "emitters": ("emitters_on", "emitters_off", "xla_cpu_fusion_emitters"),
+    "ynn": ("ynn_on", "ynn_off", "xla_cpu_ynn_reductions"),
+}
+"""--compare name -> (setting A, setting B, result file stem): each row says how much faster B is."""
 
 
 def _timed_calls(fn: Any, args: tuple, repeats: int) -> tuple[float, float]:
@@ -108,6 +120,7 @@ def main() -> None:
     ap.add_argument("--batches", default="2,64")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", default="benchmarks/results")
+    ap.add_argument("--compare", choices=sorted(COMPARISONS), default="emitters")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     tasks, batches = args.tasks.split(","), [int(b) for b in args.batches.split(",")]
@@ -115,7 +128,9 @@ def main() -> None:
         print("RESULT " + json.dumps(child(tasks, batches, args.repeats)), flush=True)
         return
     results = {}
-    for name, flag in SETTINGS.items():
+    name_a, name_b, stem = COMPARISONS[args.compare]
+    for name in (name_a, name_b):
+        flag = SETTINGS[name]
         print(f"[xla-cpu] {name}: XLA_FLAGS={flag}", flush=True)
         env = {**os.environ, "XLA_FLAGS": flag, "JAX_PLATFORMS": "cpu"}
         cmd = [
@@ -136,27 +151,32 @@ def main() -> None:
         results[name] = json.loads(
             next(line for line in out.stdout.splitlines() if line.startswith("RESULT "))[7:]
         )
-    on, off = results["emitters_on"]["rows"], results["emitters_off"]["rows"]
+    rows_a, rows_b = results[name_a]["rows"], results[name_b]["rows"]
     ratios = [
         {
             **{k: v for k, v in a.items() if k not in ("compile_s", "call_ms")},
-            "call_ms_on": a["call_ms"],
-            "call_ms_off": b["call_ms"],
-            "call_speedup_off": a["call_ms"] / b["call_ms"],
-            "compile_s_on": a["compile_s"],
-            "compile_s_off": b["compile_s"],
+            f"call_ms_{name_a}": a["call_ms"],
+            f"call_ms_{name_b}": b["call_ms"],
+            f"call_speedup_{name_b}": a["call_ms"] / b["call_ms"],
+            f"compile_s_{name_a}": a["compile_s"],
+            f"compile_s_{name_b}": b["compile_s"],
         }
-        for a, b in zip(on, off, strict=True)
+        for a, b in zip(rows_a, rows_b, strict=True)
     ]
     for r in ratios:
-        print(f"[xla-cpu] {r['what']} {r.get('task', '')} {r['batch']}: emitters off are {r['call_speedup_off']:.1f}x "
-              f"faster per call, compile {r['compile_s_on']:.0f}s -> {r['compile_s_off']:.0f}s", flush=True)  # fmt: skip
+        print(f"[xla-cpu] {r['what']} {r.get('task', '')} {r['batch']}: {name_b} is {r[f'call_speedup_{name_b}']:.2f}x "
+              f"as fast per call as {name_a}, compile {r[f'compile_s_{name_a}']:.0f}s -> {r[f'compile_s_{name_b}']:.0f}s", flush=True)  # fmt: skip
     from benchmarks.common import write_result
 
     write_result(
         args.out,
-        "xla_cpu_fusion_emitters",
-        {"date": time.strftime("%Y-%m-%d"), "settings": SETTINGS, "results": results, "comparison": ratios},
+        stem,
+        {
+            "date": time.strftime("%Y-%m-%d"),
+            "settings": {n: SETTINGS[n] for n in (name_a, name_b)},
+            "results": results,
+            "comparison": ratios,
+        },
     )
 
 

@@ -14,8 +14,9 @@ reduction goes there depends on the size of the axes it keeps: the same member's
 (``benchmarks/reduction_width_bench.py``). A pack is one vmapped learner whose member axis is as wide
 as the pack, so with YNN reductions a pack member rounds differently from its single run and
 prioritised draws carry the last-bit difference into other samples. With them off every reduction
-is XLA's own loop, whose per-element order does not depend on the kept axes: pack members are
-bit-equal to their single runs on CPU (``tests/program/test_pack_equality.py``).
+is XLA's own loop, whose per-element order does not depend on the kept axes at XLA's default
+LLVM level (at -O1 a reduction over a non-minor axis still does): pack members are bit-equal to
+their single runs on CPU (``tests/program/test_pack_equality.py``).
 
 The flag is read when JAX creates its CPU backend, i.e. at the first computation: importing
 ``envs`` (or ``mjx_vcf``) first is enough; a process that ran JAX code before keeps what it had.
