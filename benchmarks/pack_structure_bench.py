@@ -26,7 +26,8 @@ from mjx_vcf.config.train import TrainConfig
 def tiny(method: str, env: str) -> TrainConfig:
     return TrainConfig.for_method(
         method, env=env, backend="mujoco", num_envs=2, replay_capacity=2000, seeds=(1, 2),
-        tensorboard=False, progress=False, **{"sac.hidden": (32, 32), "sac.batch_size": 32},
+        tensorboard=False, progress=False,
+        **{"sac.hidden": (32, 32), "sac.batch_size": 32, "cf.forks_per_round": 2},  # 2 envs: 2 forks at most
     ).validate()  # fmt: skip
 
 
