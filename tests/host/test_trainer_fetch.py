@@ -86,3 +86,20 @@ def test_packed_runs_equal_their_single_runs(packed_runs):
         rows = _cf_rows(packed[m])
         assert rows == _cf_rows(single[m]), m
         assert sum(sum(r[1]) for r in rows) > 0, f"{m} proposed nothing: the shared rollout went untested"
+
+
+def test_one_cell_of_a_pack_is_evaluated_and_rendered_alone(packed_runs, tmp_path, capsys):
+    """A pack's checkpoints are each run's own: `mjx-vcf eval` and `rollout` of one cell restore
+    that cell alone (its config, its seeds) from the pack's checkpoint."""
+    from mjx_vcf.cli import main
+
+    configs, _, packed, _ = packed_runs
+    capsys.readouterr()
+    assert main(["eval", packed["oracle-cf"], "--episodes", "2"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["seeds"] == list(configs["oracle-cf"].seeds)
+    assert out["env_steps_per_seed"] == configs["oracle-cf"].total_steps
+    assert len(out["success_rate"]) == len(configs["oracle-cf"].seeds)
+    video = str(tmp_path / "her.gif")
+    assert main(["rollout", packed["her"], "--video", video, "--size", "32"]) == 0
+    assert os.path.getsize(video) > 0
