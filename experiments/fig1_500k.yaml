@@ -55,6 +55,9 @@ envs: [FetchSlide, FetchPush, FetchPickAndPlace]
 methods: [uniform, per, her, her+per, semantic-per, vlm-rb, oracle-cf, geometric-cf, verified-cf, vlm-cf]
 seeds: [42, 123, 999]
 total_steps: 500k
+# MuJoCo Warp stepped FetchPush 10.3x faster than MJX-JAX at batch 1,536 on an H200 (2026-12-24,
+# benchmarks/results/h200_2026-12-24/); kept at mjx here until a training run on warp is measured
+# on a GPU (a changed backend is another config hash: the cells would train afresh).
 backend: mjx
 num_envs: 200
 overrides:
