@@ -141,7 +141,7 @@ def add_config_flags(
     shows as defaults), nested configs in one argument group each. ``notes``: text added to a
     field's help by dotted name."""
     notes = notes or {}
-    cls = type(defaults)
+    cls: type = type(defaults)
     docs, hints = fields.field_docs(cls), typing.get_type_hints(cls)
     group = parser.add_argument_group(title, _plain(description) or None)
     nested = []

@@ -44,7 +44,7 @@ def coerce(tp: Any, value: Any, name: str) -> Any:
             raise ConfigError(f"{name}: expected a number, got {value!r}") from None
     if tp is str:
         return str(value)
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if isinstance(value, tp):
             return value
         if isinstance(value, dict):
@@ -128,9 +128,10 @@ def canonical_path(cls: type, dotted: str) -> str:
     out: list[str] = []
     node: Any = cls
     for part in dotted.split("."):
-        name = fields.aliases(node).get(part, part) if dataclasses.is_dataclass(node) else part
+        is_config = isinstance(node, type) and dataclasses.is_dataclass(node)
+        name = fields.aliases(node).get(part, part) if is_config else part
         out.append(name)
-        node = typing.get_type_hints(node).get(name) if dataclasses.is_dataclass(node) else None
+        node = typing.get_type_hints(node).get(name) if is_config else None
     return ".".join(out)
 
 

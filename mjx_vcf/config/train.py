@@ -23,7 +23,7 @@ import dataclasses
 import json
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 from envs import backends
 from envs.tasks import REGISTRY
@@ -84,9 +84,9 @@ def nested_problems(obj: Any) -> list[str]:
     field order)."""
     out = []
     for f in dataclasses.fields(obj):
-        value = getattr(obj, f.name)
-        if dataclasses.is_dataclass(value):
-            out += value.problems() + nested_problems(value)
+        value: Any = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            out += cast(Any, value).problems() + nested_problems(value)
     return out
 
 
