@@ -60,7 +60,11 @@ def test_sigterm_to_a_parallel_grid_ends_cleanly_and_stays_resumable(tmp_path, c
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "mjx_vcf", "grid", spec, "--out", str(out), "--jobs", "2", "--no-report"]
     grid = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=child_env(**FAST_COMPILE)
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=child_env(**FAST_COMPILE, PYTHONFAULTHANDLER="1"),  # SIGABRT dumps every thread's stack
     )
     assert grid.stdout is not None
     lines = []
@@ -70,7 +74,14 @@ def test_sigterm_to_a_parallel_grid_ends_cleanly_and_stays_resumable(tmp_path, c
             break
     time.sleep(1.0)  # the workers are importing or training
     grid.send_signal(signal.SIGTERM)
-    rest, _ = grid.communicate(timeout=60)
+    try:
+        rest, _ = grid.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        # Its workers get 10 s to stop before they are killed, so this is a hang: show where.
+        grid.send_signal(signal.SIGABRT)  # faulthandler prints where each of the driver's threads was
+        rest, _ = grid.communicate(timeout=30)
+        workers = "".join(p.read_text()[-2000:] for p in out.rglob("grid_worker.log"))
+        pytest.fail(f"the grid had not exited 60 s after SIGTERM:\n{''.join(lines)}{rest}\n{workers}")
     text = "".join(lines) + rest
     assert grid.returncode == 128 + signal.SIGTERM, text
     assert "Traceback" not in text, text

@@ -132,19 +132,46 @@ def sigterm_raises() -> Iterator[None]:
 
 
 def stop_workers(procs: Sequence[Any], grace_s: float = 10.0) -> None:
-    """SIGTERM every still-running worker, wait up to ``grace_s`` for all, then SIGKILL the rest."""
-    live = [p for p in procs if p.poll() is None]
+    """SIGTERM every still-running worker, wait up to ``grace_s`` for all, then SIGKILL the rest.
+
+    Reaps with ``os.waitpid`` rather than ``Popen.wait``: this runs after a SIGTERM raised
+    :class:`Terminated` at an arbitrary point of the worker loop, possibly inside ``Popen.poll``
+    between taking and guarding its internal lock, and a ``Popen.wait`` would then block on that
+    lock forever (a grid that never exits after SIGTERM)."""
+    live = [p for p in procs if p.returncode is None and not _reap(p)]
     for p in live:
-        p.terminate()
+        _signal(p, signal.SIGTERM)
     deadline = time.time() + grace_s
     for p in live:
-        try:
-            p.wait(timeout=max(0.0, deadline - time.time()))
-        except subprocess.TimeoutExpired:  # it ignored SIGTERM
-            p.kill()
-            p.wait()
+        while not _reap(p) and time.time() < deadline:
+            time.sleep(0.05)
+        if p.returncode is None:  # it ignored SIGTERM
+            _signal(p, signal.SIGKILL)
+            while not _reap(p):
+                time.sleep(0.05)
     if live:
         print(f"[grid] stopped {len(live)} running worker(s); they resume from their checkpoints", flush=True)
+
+
+def _signal(proc: Any, signum: int) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        os.kill(proc.pid, signum)
+
+
+def _reap(proc: Any) -> bool:
+    """True once ``proc`` has exited (its status reaped into ``proc.returncode``); never blocks."""
+    if proc.returncode is not None:
+        return True
+    try:
+        pid, status = os.waitpid(proc.pid, os.WNOHANG)
+    except ChildProcessError:  # reaped already (by Popen itself)
+        if proc.returncode is None:
+            proc.returncode = -1
+        return True
+    if pid == 0:
+        return False
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return True
 
 
 def _drive_workers(
