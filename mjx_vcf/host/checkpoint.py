@@ -387,19 +387,10 @@ def restore_latest(
             if meta is None:
                 skip(step, path, "corrupt, meta.json is unreadable or differs from its checksum", True)
                 continue
-            try:
-                tree = mngr.restore(step, args=ocp.args.StandardRestore(abstract_tree))
-            except Exception as e:  # damaged files, or a checkpoint this run cannot read
-                error = f"{type(e).__name__}: {str(e)[:300]}"
-                bad_files = _file_damage(path, meta.get("files"))
-                if not bad_files:
-                    proof = (
-                        "its files match their checksums" if "files" in meta else "it has no file checksums"
-                    )
-                    raise UnprovenDamage(
-                        f"{path} cannot be restored into this run's state ({error.splitlines()[0][:200]}), "
-                        f"but {proof}: it is kept, not deleted; move it away to resume from an older one"
-                    ) from None
+            # Every file against its checksum first: a damaged byte that the restore does not read
+            # (or reads without noticing) still proves the checkpoint damaged.
+            bad_files = _file_damage(path, meta.get("files"))
+            if bad_files:
                 skip(
                     step,
                     path,
@@ -407,6 +398,15 @@ def restore_latest(
                     True,
                 )
                 continue
+            try:
+                tree = mngr.restore(step, args=ocp.args.StandardRestore(abstract_tree))
+            except Exception as e:  # a checkpoint this run cannot read, its files intact
+                error = f"{type(e).__name__}: {str(e)[:300]}"
+                proof = "its files match their checksums" if "files" in meta else "it has no file checksums"
+                raise UnprovenDamage(
+                    f"{path} cannot be restored into this run's state ({error.splitlines()[0][:200]}), "
+                    f"but {proof}: it is kept, not deleted; move it away to resume from an older one"
+                ) from None
             bad = _mismatches(tree, meta.get("checksums"))
             if bad:
                 skip(step, path, f"corrupt, checksum mismatch in {', '.join(bad[:3])}", True)
