@@ -26,8 +26,10 @@ import inspect
 import json
 import logging
 import os
+import re
 import shutil
 import sys
+import warnings
 import zlib
 from collections.abc import Iterator
 from typing import Any
@@ -167,12 +169,16 @@ _skipped: dict[str, str] = {}
 later in the same process, says what it found there."""
 
 
-_ORPHANED = ("Future exception was never retrieved", "Task exception was never retrieved")
+_ORPHANED = re.compile(r"^_?\w*(Future|Task) exception was never retrieved")
+"""asyncio's line for a collected future whose exception nobody read (``Future``, ``Task``,
+``_GatheringFuture``, ...)."""
+_UNAWAITED_READ = "coroutine '_read_array_index_and_device_put' was never awaited"
+"""The RuntimeWarning an orbax read coroutine closed unfinished by a failed restore leaves."""
 
 
 class _DropOrphanedReads(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
-        return not str(record.msg).startswith(_ORPHANED)
+        return not _ORPHANED.match(str(record.msg))
 
 
 _quiet_installed = False
@@ -211,6 +217,7 @@ def _quiet_failed_reads() -> Iterator[None]:
 
         sys.unraisablehook = hook
         logging.getLogger("asyncio").addFilter(_DropOrphanedReads())
+        warnings.filterwarnings("ignore", message=re.escape(_UNAWAITED_READ), category=RuntimeWarning)
         _quiet_installed = True
     try:
         yield

@@ -96,7 +96,10 @@ def test_buffer_holds_only_verifier_accepted_counterfactuals(faulty_run):
     accepted = sum(r.get("vlm_accepted", 0) for r in records)
     written = sum(r.get("vlm_written", 0) for r in records)
     verified = sum(r.get("vlm_verified", 0) for r in records)
-    assert written == accepted and verified > accepted >= 0, (verified, accepted)
+    # How many answers reach a chunk depends on the worker threads' timing (on a loaded CPU one
+    # run verified a single proposal, and it was accepted), so a rejection is not guaranteed here;
+    # the verifier's rejections are tested on their own (tests/channels/test_verifier.py).
+    assert written == accepted and verified >= accepted >= 0 and verified > 0, (verified, accepted)
     # Re-verify what is stored: the env's own sparse reward must fire in every CF episode.
     checked, bad = counterfactuals_accepted(faulty_run["replay"], faulty_run["env"])
     assert bad == [], f"unaccepted rollouts stored at (seed, slot) {bad}"
