@@ -22,7 +22,7 @@ from mjx_vcf.config.train import TrainConfig
 from mjx_vcf.config.vlm import PROVIDERS
 from mjx_vcf.errors import ConfigError, UserError
 from mjx_vcf.experiments.grid.layout import CELLS_DIR, GRID_FILE, NOT_RUN_VLM, CellStatus, config_hash
-from mjx_vcf.experiments.grid.spec import GridSpec, format_steps, sweep_label
+from mjx_vcf.experiments.grid.spec import GridSpec, format_steps, sweep_label, sweep_parts
 from mjx_vcf.host.runlog import write_json_atomic
 
 ONLY_KEYS = ("method", "env", "id")
@@ -140,7 +140,7 @@ def plan(spec: GridSpec) -> list[Cell]:
         leaf = f"{method}@{provider}" if vlm_cell and provider else method
         if point:
             label += f" [{sweep_label(point)}]"
-            leaf += "".join(f"~{part}" for part in sweep_label(point).split(" "))
+            leaf += "".join(f"~{part}" for part in sweep_parts(point))
         cells.append(
             Cell(
                 index=len(cells),

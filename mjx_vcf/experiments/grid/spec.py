@@ -115,10 +115,15 @@ class GridSpec:
         ]
 
 
+def sweep_parts(point: Mapping[str, Any]) -> list[str]:
+    """A sweep point as ``field=value`` strings: ``["sac.actor_lr=0.001", "sac.tau=0.01"]``."""
+    return [f"{k}={_value_text(v)}" for k, v in point.items()]
+
+
 def sweep_label(point: Mapping[str, Any]) -> str:
     """A sweep point as cells and tables show it: ``sac.actor_lr=0.001 sac.tau=0.01`` (no commas:
     ``--only`` splits on them)."""
-    return " ".join(f"{k}={_value_text(v)}" for k, v in point.items())
+    return " ".join(sweep_parts(point))
 
 
 def _value_text(value: Any) -> str:
