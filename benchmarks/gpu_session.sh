@@ -72,6 +72,15 @@ for part in ${1//,/ }; do
     packbench)  # what packing buys on the GPU: three methods alone vs packed (compile + round times)
       job packbench 200 400 python3 benchmarks/pack_bench.py --env FetchPush --methods her,per,oracle-cf \
         --num-envs 64 --backend mjx --rounds 2 --out "$OUT" ;;
+    packher)  # Figure 1's `her` cell alone at its 200 envs per seed (the baseline of pack8, same host)
+      job packher 120 300 python3 benchmarks/pack_bench.py --env FetchPush --methods her --num-envs 200 \
+        --backend "${PACK_BACKEND:-mjx}" --rounds 2 --skip-single --out "$OUT/packher_${PACK_BACKEND:-mjx}" ;;
+    pack8)  # Figure 1's 8 non-VLM methods as one packed program (one learner of 8 x 3 seeds), 200 envs
+      # per seed: its learning round against packher's is what one pack per env costs over one cell
+      job pack8 200 450 python3 benchmarks/pack_bench.py --env FetchPush --num-envs 200 \
+        --backend "${PACK_BACKEND:-mjx}" --rounds 2 --skip-single --out "$OUT/pack8_${PACK_BACKEND:-mjx}" ;;
+    reduction)  # are a vmapped learner's members bit-equal at every member count on this device
+      job reduction 30 150 python3 benchmarks/reduction_width_bench.py --settings current --out "$OUT" ;;
     sweep)  # solver settings' throughput and contact parity at the training batch
       # (closed loop too: open-loop replays through contact diverge at 10/10 in MJX on CPU, docs/PARITY.md)
       job sweep 150 300 python3 benchmarks/env_bench.py --tasks FetchPush --backend mjx --batches 1536 --steps 10 \
