@@ -49,10 +49,11 @@ def test_resume_with_another_thread_count_reproduces_the_uninterrupted_run(tiny_
 
 @pytest.fixture(scope="module")
 def packed_runs(tiny_run, tmp_path_factory):
-    """her (the tiny run's config), oracle-cf and geometric-cf (snapshots in two groups only;
-    closed- and open-loop candidates verified in one shared rollout), each alone and all three
-    packed. (A PER run with another seed count
-    is packed in test_trainer.py's checkpoint test.)"""
+    """her (the tiny run's config), oracle-cf and geometric-cf packed (snapshots in two groups
+    only; closed- and open-loop candidates verified in one shared rollout). Each counterfactual
+    member equals its single run bit for bit in tests/program/test_pack_equality.py; here her's
+    single run is the tiny run. (A PER run with another seed count is packed in test_trainer.py's
+    checkpoint test.)"""
     from mjx_vcf.host.trainer import Trainer
 
     root = tmp_path_factory.mktemp("packed")
@@ -65,26 +66,21 @@ def packed_runs(tiny_run, tmp_path_factory):
             "geometric-cf", str(root / "geometric-cf"), {"cf.forks_per_round": 2}, env=FETCH_ENV
         ),
     }
-    single = {"her": tiny_run[0]}
-    for m in ("oracle-cf", "geometric-cf"):
-        single[m] = str(root / f"single_{m}")
-        Trainer(configs[m], single[m]).run()
     dirs = [c.out_dir for c in configs.values()]
     summaries = Trainer.packed(list(configs.values()), dirs).run()
-    return configs, single, dict(zip(configs, dirs, strict=True)), summaries
+    return configs, tiny_run[0], dict(zip(configs, dirs, strict=True)), summaries
 
 
-def test_packed_runs_equal_their_single_runs(packed_runs):
-    configs, single, packed, summaries = packed_runs
+def test_a_pack_with_counterfactual_runs_trains_each_as_its_own_run(packed_runs):
+    configs, her_single, packed, summaries = packed_runs
     assert [s["method"] for s in summaries] == list(configs)
+    assert_rows_close(_eval_rows(packed["her"]), _eval_rows(her_single))
+    assert_rows_close(_train_rows(packed["her"]), _train_rows(her_single))
     for m in configs:
-        assert_rows_close(_eval_rows(packed[m]), _eval_rows(single[m]))
-        assert_rows_close(_train_rows(packed[m]), _train_rows(single[m]))
         with open(os.path.join(packed[m], "summary.json")) as f:
             assert json.load(f)["packed_with"] == list(configs)
     for m in ("oracle-cf", "geometric-cf"):
         rows = _cf_rows(packed[m])
-        assert rows == _cf_rows(single[m]), m
         assert sum(sum(r[1]) for r in rows) > 0, f"{m} proposed nothing: the shared rollout went untested"
 
 

@@ -130,3 +130,11 @@ def test_the_sweep_learns_differently(pack_and_singles):
         for name in ("her", *(f"her-lr{lr:g}" for lr in LEARNING_RATES))
     }
     assert len({tuple(v) for v in losses.values()}) == 3, losses
+
+
+@pytest.mark.parametrize("name", ["oracle-cf", "geometric-cf"])
+def test_the_counterfactual_runs_proposed_and_verified(pack_and_singles, name):
+    """Their equality covers the shared verifier rollout only if candidates went through it."""
+    packed, _ = pack_and_singles
+    records = [r for r in logged(packed[name].out_dir)["records"] if "cf_proposals" in r]
+    assert sum(sum(r["cf_proposals"]) for r in records) > 0, f"{name} proposed nothing"

@@ -9,13 +9,17 @@ import pytest
 
 from mjx_vcf.config.train import TrainConfig
 from tests.reliability.harness import FAST_COMPILE, Launch, write_run_config
-from tests.runs import FETCH_ENV, tiny_config
+from tests.runs import TOY_ENV, tiny_config
 
 
 def rel_config(run_dir: str | Path, **overrides) -> TrainConfig:
-    """The trainer tests' tiny CPU run (FetchReach, mujoco, 2 envs, 2 seeds, 32x32 nets), with one
-    evaluation per episode round (100 env steps) and a checkpoint every two."""
-    base = {"env": FETCH_ENV, "total_steps": 800, "eval_every": 100, "checkpoint_every": 200}
+    """The trainer tests' tiny CPU run (the toy env, 2 envs, 2 seeds, 32x32 nets), with one
+    evaluation per episode round (100 env steps) and a checkpoint every two. The toy env because
+    its programs stay in the persistent compilation cache, so each child launch loads them instead
+    of compiling them again (the kill/resume test: 33 s -> 16 s on the 2-core CPU); a resume
+    through Fetch's physics state is tested in tests/host/test_trainer_fetch.py, and the cases
+    that need Fetch (VLM channels, cameras) pass ``env=FETCH_ENV``."""
+    base = {"env": TOY_ENV, "total_steps": 800, "eval_every": 100, "checkpoint_every": 200}
     return tiny_config(str(run_dir), **{**base, **overrides})
 
 

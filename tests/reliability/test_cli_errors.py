@@ -11,6 +11,7 @@ import pytest
 
 from tests.reliability.conftest import rel_config
 from tests.reliability.harness import assert_one_line_user_error
+from tests.runs import FETCH_ENV
 
 TINY = ["train", "--env", "FetchReach", "--backend", "mujoco", "--steps", "400", "--num-envs", "2"]
 
@@ -19,7 +20,9 @@ def _run_dir(root: Path, config_text: str | None = None) -> str:
     """A run directory holding only a config.json (the tiny run's unless ``config_text``)."""
     run = root / "run"
     run.mkdir(exist_ok=True)
-    (run / "config.json").write_text(config_text if config_text is not None else rel_config(run).to_json())
+    (run / "config.json").write_text(
+        config_text if config_text is not None else rel_config(run, env=FETCH_ENV).to_json()
+    )
     return str(run)
 
 

@@ -16,6 +16,7 @@ from mjx_vcf.config.train import METHODS
 from mjx_vcf.host import checkpoint
 from tests.reliability.conftest import rel_config
 from tests.reliability.harness import FAST_COMPILE, Launch, assert_one_line_user_error, comparable
+from tests.runs import TOY_ENV
 
 
 def _foreign_run(ref_dir: Path, run_dir: Path, config) -> dict[str, dict[str, str]]:
@@ -33,7 +34,7 @@ def _files(run_dir: Path) -> dict[str, dict[str, str]]:
 
 
 FOREIGN = {
-    "env": (lambda c: dataclasses.replace(c, env="FetchPush"), 'env: "FetchReach" -> "FetchPush"'),
+    "env": (lambda c: dataclasses.replace(c, env="FetchPush"), f'env: "{TOY_ENV}" -> "FetchPush"'),
     "method": (lambda c: METHODS["per"](dataclasses.replace(c, method="per")), 'method: "her" -> "per"'),
     "sac.gamma": (lambda c: dataclasses.replace(c, sac=dataclasses.replace(c.sac, gamma=0.95)), "sac.gamma"),
     "seeds": (lambda c: dataclasses.replace(c, seeds=(1, 3)), "seeds: [1, 2] -> [1, 3]"),

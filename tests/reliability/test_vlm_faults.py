@@ -25,6 +25,7 @@ from tests.reliability.fault_server import (
     train_through_faulty_api,
 )
 from tests.reliability.harness import rows
+from tests.runs import FETCH_ENV
 
 SENTINEL = "sk-ant-api03-RELIABILITY-SENTINEL-7f3a9c0e5b1d4a2f8e6c"
 BUDGET_USD = 0.25
@@ -38,7 +39,7 @@ def faulty_run(tmp_path_factory):
     """One verified-CF run (FetchReach, 2 seeds, 1000 env steps) through the fault server."""
     root = tmp_path_factory.mktemp("vlm_faults")
     run_dir = root / "run"
-    base = rel_config(run_dir, total_steps=1000, replay_capacity=1500, checkpoint_every=500)
+    base = rel_config(run_dir, env=FETCH_ENV, total_steps=1000, replay_capacity=1500, checkpoint_every=500)
     overrides = {
         "vlm.provider": "anthropic",
         "vlm.min_success": 0.0,

@@ -30,21 +30,24 @@ os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 
 from mjx_vcf.cli import main
 from mjx_vcf.host import runlock
-from tests.runs import FETCH_ENV, TINY_GRID
+from tests.runs import TINY_GRID, TOY_ENV
 
-TINY = {**TINY_GRID, "envs": [FETCH_ENV]}
-"""The tiny grid on the Fetch task, as these cases were written for."""
+ENV = TOY_ENV
+"""The toy goal env: what is tested is where and how the cells run, not their physics, and its
+programs stay in the persistent compilation cache the local grid fills for every Ray worker."""
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
 SPEC = {
-    **TINY,
+    **TINY_GRID,
     "name": "tiny_ray",
     "note": "ray launcher test grid",
-    "envs": ["FetchReach", "FetchPush"],
+    "envs": [ENV],
     "methods": ["her", "per"],
+    "total_steps": 600,
 }
-"""test_grid.py's tiny grid (its trainer settings, C-MuJoCo backend), 2 envs x 2 methods."""
+"""test_grid.py's tiny grid (its trainer settings), 2 methods, to 600 steps: checkpoints at 200 and
+400 before the summary, so a worker is caught mid-unit with time to spare."""
 TIMING_KEYS = ("wall_s", "compile_s", "startup_s", "learning_curve")
 """summary.json fields that are clocks or paths, not results."""
 WAIT_S = 600
@@ -225,7 +228,7 @@ def _hold_at_checkpoint(run_dir: str, pid: int, timeout: float = WAIT_S) -> None
         if has_complete_checkpoint(run_dir) and not os.path.exists(os.path.join(run_dir, "summary.json")):
             return
         os.kill(pid, signal.SIGCONT)
-        time.sleep(0.3)
+        time.sleep(0.1)
     raise AssertionError(f"{run_dir}: no checkpoint within {timeout} s")
 
 
@@ -328,7 +331,7 @@ def test_returned_files_are_written_whole_and_records_appended(tmp_path, monkeyp
 
 @pytest.mark.slow
 def test_local_ray_instance_reproduces_the_local_runner(spec_path, local_grid, tmp_path, capsys):
-    """ray.init(num_cpus=2) in this process, 2 envs x 2 methods: every cell's eval.csv numbers and
+    """ray.init(num_cpus=2) in this process, 2 methods: every cell's eval.csv numbers and
     summary equal the local runner's, with the same grid_runs.json records, and the report builds."""
     ray = pytest.importorskip("ray")
 
@@ -340,7 +343,7 @@ def test_local_ray_instance_reproduces_the_local_runner(spec_path, local_grid, t
     finally:
         ray.shutdown()
     text = capsys.readouterr().out
-    assert "storage: shared (1 of 1 node(s) see" in text and text.count("-> ray task on ") == 4
+    assert "storage: shared (1 of 1 node(s) see" in text and text.count("-> ray task on ") == 2
     cells = [(e, m) for e in SPEC["envs"] for m in SPEC["methods"]]
     _assert_same_numbers(out, local_grid, cells)
     for env, method in cells:
@@ -357,10 +360,10 @@ def test_non_shared_storage_brings_every_file_back(spec_path, local_grid, cluste
     and no checkpoint crossed over."""
     out, scratch = str(tmp_path / "copy"), str(tmp_path / "scratch")
     args = _ray_args(out, cluster, "--storage", "copy", "--scratch", scratch)
-    assert main(["grid", spec_path, *args, "--only", "env=FetchReach", "--no-report"]) == 0
+    assert main(["grid", spec_path, *args, "--only", f"env={ENV}", "--no-report"]) == 0
     text = capsys.readouterr().out
     assert "storage: copy (forced;" in text and "storage copy" in text
-    cells = [("FetchReach", "her"), ("FetchReach", "per")]
+    cells = [(ENV, "her"), (ENV, "per")]
     _assert_same_numbers(out, local_grid, cells)
     for env, method in cells:
         run_dir, local_dir = _cell(out, env, method), _cell(local_grid, env, method)
@@ -377,7 +380,7 @@ def test_non_shared_storage_brings_every_file_back(spec_path, local_grid, cluste
     # Each unit's scratch run is removed once its files are back.
     assert glob.glob(os.path.join(scratch, "*", "units", "*")) == []
     # Done cells are skipped by the next invocation, whichever storage it uses.
-    assert main(["grid", spec_path, *args, "--only", "env=FetchReach", "--no-report"]) == 0
+    assert main(["grid", spec_path, *args, "--only", f"env={ENV}", "--no-report"]) == 0
     assert "0 to train, 2 done" in capsys.readouterr().out
 
 
@@ -387,18 +390,18 @@ def test_a_killed_ray_worker_is_retried_and_resumes(spec_path, local_grid, clust
     dies with it, the driver submits the unit again, the retry resumes from the checkpoint, the
     final numbers equal an uninterrupted run's and the status table shows the retry."""
     out = str(tmp_path / "kill")
-    run_dir = _cell(out, "FetchReach", "her")
-    only = ["--only", "env=FetchReach,method=her"]
+    run_dir = _cell(out, ENV, "her")
+    only = ["--only", f"env={ENV},method=her"]
     driver = Driver([spec_path, *_ray_args(out, cluster, "--no-report", *only)])
-    ray_pid = int(driver.wait_for(r"FetchReach +her .*-> ray task on .* pid (\d+), attempt 1").group(1))
+    ray_pid = int(driver.wait_for(rf"{ENV} +her .*-> ray task on .* pid (\d+), attempt 1").group(1))
     child = _worker_child(ray_pid)
     _hold_at_checkpoint(run_dir, child)
     os.kill(ray_pid, signal.SIGKILL)
     assert _gone(child), "the grid worker outlived its Ray worker"
-    driver.wait_for(r"FetchReach/her: WorkerCrashedError on .*; retry 1/3")
+    driver.wait_for(rf"{ENV}/her: WorkerCrashedError on .*; retry 1/3")
     assert driver.finish() == 0, driver.text
-    assert re.search(r"FetchReach/her +\| done +\| \S+ \| 1 \(WorkerCrashedError\)", driver.text), driver.text
-    _assert_same_numbers(out, local_grid, [("FetchReach", "her")])
+    assert re.search(rf"{ENV}/her +\| done +\| \S+ \| 1 \(WorkerCrashedError\)", driver.text), driver.text
+    _assert_same_numbers(out, local_grid, [(ENV, "her")])
     runs = _runs(run_dir)
     assert [(r["action"], r["outcome"]) for r in runs] == [("resume", "done")]
 
@@ -407,16 +410,16 @@ def test_a_killed_ray_worker_is_retried_and_resumes(spec_path, local_grid, clust
 def test_an_interrupted_driver_cancels_and_a_relaunch_resumes(
     spec_path, local_grid, cluster, tmp_path, capsys
 ):
-    """SIGTERM of the driver while FetchReach/her is done and FetchReach/per is mid-unit: the task
+    """SIGTERM of the driver while the her cell is done and the per cell is mid-unit: the task
     is cancelled and its worker stopped; the relaunch skips her and resumes per from its
     checkpoint, with the local runner's numbers for both."""
     out = str(tmp_path / "interrupt")
-    args = _ray_args(out, cluster, "--only", "env=FetchReach", "--no-report")
+    args = _ray_args(out, cluster, "--only", f"env={ENV}", "--no-report")
     driver = Driver([spec_path, *args])
-    ray_pid = int(driver.wait_for(r"FetchReach +per .*-> ray task on .* pid (\d+)").group(1))
+    ray_pid = int(driver.wait_for(rf"{ENV} +per .*-> ray task on .* pid (\d+)").group(1))
     child = _worker_child(ray_pid)
-    _hold_at_checkpoint(_cell(out, "FetchReach", "per"), child)
-    driver.wait_for(r"FetchReach/her: done")
+    _hold_at_checkpoint(_cell(out, ENV, "per"), child)
+    driver.wait_for(rf"{ENV}/her: done")
     driver.proc.send_signal(signal.SIGTERM)
     assert driver.finish(timeout=120) != 0
     assert "cancelled 1 unit(s); run the same command again to resume them" in driver.text, driver.text
@@ -424,8 +427,6 @@ def test_an_interrupted_driver_cancels_and_a_relaunch_resumes(
     assert main(["grid", spec_path, *args]) == 0
     text = capsys.readouterr().out
     assert "1 to train, 1 done" in text and text.count("-> ray task on ") == 1
-    _assert_same_numbers(out, local_grid, [("FetchReach", "her"), ("FetchReach", "per")])
-    assert [r["action"] for r in _runs(_cell(out, "FetchReach", "her"))] == ["fresh"]
-    assert [(r["action"], r["outcome"]) for r in _runs(_cell(out, "FetchReach", "per"))] == [
-        ("resume", "done")
-    ]
+    _assert_same_numbers(out, local_grid, [(ENV, "her"), (ENV, "per")])
+    assert [r["action"] for r in _runs(_cell(out, ENV, "her"))] == ["fresh"]
+    assert [(r["action"], r["outcome"]) for r in _runs(_cell(out, ENV, "per"))] == [("resume", "done")]
