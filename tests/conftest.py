@@ -91,10 +91,30 @@ SLOW_TESTS = frozenset(
 """Whole-run tests in files whose other tests are quick (node ids without parameters)."""
 
 
+LONGEST_FIRST = (
+    "tests/program/test_pack_equality.py",
+    "tests/experiments/grid/test_ray_launcher.py",
+    "tests/envs/test_envs.py",
+    "tests/program/test_distributed.py",
+    "tests/host/test_trainer_fetch.py",
+    "tests/experiments/grid/test_grid.py",
+    "tests/reliability/test_kill_resume.py",
+    "tests/reliability/test_vlm_faults.py",
+)
+"""The longest files (2-core CPU, CONTRIBUTING.md "Times"), in the order they are handed out. xdist
+gives files to workers in collection order (with ``--no-loadscope-reorder``, pyproject's addopts;
+its default order, most tests first, handed these few-test files out last), and a long file that
+starts last sets how long the other worker idles at the end: the longest first leaves only short
+files for the end."""
+
+
 def pytest_collection_modifyitems(config, items) -> None:
     """Every file but SPREAD_MODULES is one xdist group (``--dist loadgroup``): its module and
     session fixtures, e.g. the trained runs the equality tests share, are built once, on one
-    worker. SLOW_MODULES' and SLOW_TESTS' tests and MJX tests are marked slow."""
+    worker. LONGEST_FIRST's files are collected first. SLOW_MODULES' and SLOW_TESTS' tests and MJX
+    tests are marked slow."""
+    rank = {path: i for i, path in enumerate(LONGEST_FIRST)}
+    items[:] = sorted(items, key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))
     for item in items:
         path = item.nodeid.split("::", 1)[0]
         if path not in SPREAD_MODULES:

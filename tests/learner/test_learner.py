@@ -162,7 +162,9 @@ def test_sac_losses_match_hand_computation():
         weight=jnp.asarray(rng.uniform(0.2, 1.0, b), jnp.float32),
     )
     key = jax.random.key(9)
-    loss, _ = sac.critic_loss(state.critic_params, nets, state, batch, key, sac.SACParams.of(cfg, 2))
+    # Jitted: op by op, the loss and the update dispatch hundreds of tiny compiles (5 s on the 2-core CPU).
+    critic_loss = jax.jit(lambda p, s, bt, k: sac.critic_loss(p, nets, s, bt, k, sac.SACParams.of(cfg, 2)))
+    loss, _ = critic_loss(state.critic_params, state, batch, key)
     # By hand: sample a' from the actor at x', target = r + gamma (min Q'(x', a') - alpha log pi(a'|x')).
     mean, log_std = nets.actor.apply(state.actor_params, batch.next_x)
     a2, logp2 = sample_action(mean, log_std, key)
@@ -180,7 +182,7 @@ def test_sac_losses_match_hand_computation():
         rtol=1e-6,
     )
     # One update changes all parameters, keeps everything finite, moves the target by tau.
-    new, metrics, td = sac.update(nets, state, batch, key, cfg)
+    new, metrics, td = jax.jit(lambda s, bt, k: sac.update(nets, s, bt, k, cfg))(state, batch, key)
     assert all(np.isfinite(float(v)) for v in metrics.values())
     assert td.shape == (b,)
     leaf_old = jax.tree.leaves(state.target_critic_params)[0]
