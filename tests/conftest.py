@@ -73,6 +73,7 @@ SLOW_MODULES = frozenset(
         "tests/reliability/test_foreign_checkpoints.py",
         "tests/reliability/test_kill_resume.py",
         "tests/reliability/test_one_writer.py",
+        "tests/reliability/test_report_damaged_logs.py",
         "tests/reliability/test_vlm_faults.py",
     }
 )
@@ -86,6 +87,10 @@ SLOW_TESTS = frozenset(
         "tests/reliability/test_error_lines.py::test_a_full_disk_then_a_read_only_folder_are_one_line_and_the_run_survives",
         "tests/reliability/test_nonfinite.py::test_nonfinite_reward_or_loss_stops_at_its_step",
         "tests/reliability/test_vlm_auth.py::test_failed_calls_are_summarised_loudly",
+        "tests/reliability/test_vlm_outcomes.py::test_calls_in_flight_at_the_end_are_counted_abandoned",
+        "tests/reliability/test_vlm_outcomes.py::test_calls_that_time_out_at_the_end_are_counted_as_timeouts",
+        "tests/reliability/test_vlm_outcomes.py::test_a_spent_budget_is_its_own_outcome_in_the_run_summary",
+        "tests/reliability/test_run_dir.py::test_overwrite_replaces_the_old_run_entirely",
     }
 )
 """Whole-run tests in files whose other tests are quick (node ids without parameters)."""
