@@ -16,9 +16,10 @@ def rel_config(run_dir: str | Path, **overrides) -> TrainConfig:
     """The trainer tests' tiny CPU run (the toy env, 2 envs, 2 seeds, 32x32 nets), with one
     evaluation per episode round (100 env steps) and a checkpoint every two. The toy env because
     its programs stay in the persistent compilation cache, so each child launch loads them instead
-    of compiling them again (the kill/resume test: 33 s -> 16 s on the 2-core CPU); a resume
-    through Fetch's physics state is tested in tests/host/test_trainer_fetch.py, and the cases
-    that need Fetch (VLM channels, cameras) pass ``env=FETCH_ENV``."""
+    of compiling them again (a tiny run's CLI launch: 8.3 s on FetchReach, 5.1 s on the toy env
+    with a warm cache, 2-core CPU); a resume through Fetch's physics state is tested in
+    tests/host/test_trainer_fetch.py, and the cases that need Fetch (VLM channels, cameras) pass
+    ``env=FETCH_ENV``."""
     base = {"env": TOY_ENV, "total_steps": 800, "eval_every": 100, "checkpoint_every": 200}
     return tiny_config(str(run_dir), **{**base, **overrides})
 
