@@ -15,7 +15,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import numpy as np
@@ -33,10 +33,12 @@ from mjx_vcf.host.runlog import (
     write_json_atomic,
     write_text_atomic,
 )
-from mjx_vcf.host.vlm_channel import HostVLMChannel
 from mjx_vcf.program import distributed
 from mjx_vcf.program.health import check_finite, check_health
 from mjx_vcf.program.program import Program, Progress, committed
+
+if TYPE_CHECKING:
+    from mjx_vcf.host.vlm_channel import HostVLMChannel
 
 CHECKPOINT_MAY_DIFFER = frozenset(fields_with_role(TrainConfig, "host_only")) | frozenset(
     fields_with_role(TrainConfig, "resume_may_change")
@@ -46,6 +48,15 @@ what only the host loop reads (schedule, logs, files), and what a ``--resume`` m
 changes how a run is logged, kept or placed (``devices``: the checkpoint holds the real states,
 whatever the mesh; ``threads``: bit-identical results). Any other difference means the
 checkpoint holds another computation's numbers."""
+
+
+def _vlm_channel(program: Program) -> HostVLMChannel:
+    """The host VLM channel of a VLM run, imported only then: the providers load their HTTP
+    clients and SDK (anthropic, httpx2) at import, which a run without a VLM must not need (a
+    GPU host with only the physics and learning packages trains every other method)."""
+    from mjx_vcf.host.vlm_channel import HostVLMChannel
+
+    return HostVLMChannel(program.groups[0])
 
 
 def _last_logged_success(run_dir: str) -> list[float] | None:
@@ -287,7 +298,7 @@ class Trainer:
         loses everything since the last scheduled checkpoint."""
         self.stopped_at_deadline = False
         # The channel first: its preflight refuses a rejected key before the run dir is touched.
-        channel = HostVLMChannel(self.program.groups[0]) if self.program.host_vlm else None
+        channel = _vlm_channel(self.program) if self.program.host_vlm else None
         try:
             with runlock.holding(self.run_dirs):  # one writer per run directory
                 if resume:

@@ -3,7 +3,9 @@ and its sub-configs, the task registry and the parser are JAX-free, and the trai
 imported only once a run is about to be built.
 
 Each case runs ``python -m mjx_vcf ARGS`` (``runpy``, as ``-m`` does) in a child process that then
-reports which heavy modules it imported."""
+reports which heavy modules it imported. And a run of a method without a VLM trains in a child
+where the VLM SDK and its HTTP clients cannot be imported at all (a GPU host with only the physics
+and learning packages): the providers are loaded only by a run that calls a VLM."""
 
 from __future__ import annotations
 
@@ -13,7 +15,8 @@ import sys
 
 import pytest
 
-from tests.reliability.harness import child_env
+from tests.reliability.conftest import rel_config
+from tests.reliability.harness import FAST_COMPILE, child_env, write_run_config
 
 HEAVY = ("jax", "jaxlib", "mujoco", "flax")
 
@@ -91,3 +94,49 @@ def test_config_modules_import_no_jax():
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.strip() == "[]", proc.stdout
+
+
+VLM_SDK = ("anthropic", "httpx2", "httpcore2")
+
+WITHOUT_SDK = """
+import json, runpy, sys
+for m in SDK:
+    sys.modules[m] = None  # any import of it now raises ImportError
+try:
+    import anthropic
+    blocked = False
+except ImportError:
+    blocked = True
+sys.argv = ["mjx-vcf", *json.loads(sys.argv[1])]
+try:
+    runpy.run_module("mjx_vcf", run_name="__main__", alter_sys=True)
+    code = 0
+except SystemExit as e:
+    code = e.code
+loaded = sorted(m for m in sys.modules if m.split(".")[0] in SDK and sys.modules[m] is not None)
+print(json.dumps({"rc": code, "blocked": blocked, "loaded": loaded}))
+"""
+
+
+def test_a_run_without_a_vlm_trains_without_the_vlm_sdk(tmp_path):
+    run_dir = tmp_path / "run"
+    write_run_config(run_dir, rel_config(run_dir, total_steps=400))
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            f"SDK = {VLM_SDK!r}\n{WITHOUT_SDK}",
+            json.dumps(["train", "--resume", str(run_dir)]),
+        ],
+        env=child_env(**FAST_COMPILE),
+        capture_output=True,
+        text=True,
+        timeout=240,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["blocked"], "the child could still import the SDK"
+    assert report["rc"] == 0, proc.stderr[-3000:]
+    assert report["loaded"] == []
+    assert json.loads((run_dir / "summary.json").read_text())["env_steps_per_seed"] == 400
