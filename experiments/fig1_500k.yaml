@@ -18,21 +18,21 @@
 #   and evaluations; the counterfactual cells add their verifier rollouts.
 # - Three packs of 8 methods at 64 envs sharing one H100 ran 42-67 s per round of 8 x 3 x 3,200 env
 #   steps (benchmarks/results/h100_2026-12-14/grid_pack_calls.md): ~4,600 env-steps/s for the GPU.
-# So the 24 cells that need no VLM (36M env steps) need about 2.2-4.5 GPU-hours; the FetchSlide row's
-# five priority cells about 30-60 min.
+# - Measured since, on an H200 (2026-12-24, benchmarks/results/h200_2026-12-24_1155utc/): this
+#   file's FetchPush pack of the 8 methods at 200 envs x 3 seeds learns at 50.2 s per 10k-step
+#   round on MJX-JAX (20.4 s on warp), 4.72x the `her` cell alone (10.6 s; 4.3 s on warp), and
+#   compiles in 146 s + 61 s for its evaluation (39 s + 9 s on warp).
+# So the 24 cells that need no VLM are three packs of 50 rounds each: about 42 min of rounds per
+# pack on MJX-JAX (~2.1 GPU-hours for the three, plus compile and evaluations; Slide's and
+# PickAndPlace's physics are not timed at this size), ~17 min per pack on warp.
 #
 # GPU plan: ONE PACK PER ENV (`--pack`). The 8 methods that need no VLM share every setting but
 # their method numbers, so each env's 8 cells are one packed program whose 8 x 3 seeds are the 24
-# members of one vmapped learner: one update scan per vector step instead of eight (on a GPU one
-# SAC update is launch-bound, so eight scans cost about eight times one; mjx_vcf/program/group.py).
-# On this CPU the structure is measured (benchmarks/results/pack_structure_cpu.json: the while
-# loops of a round of a 6-method pack, 37 before, 18 after, 17 for one method alone); the GPU
-# round time of the 8-method pack against the single `her` run is not measured yet, so the cost
-# above still counts eight scans. Commands owed on a GPU host (same host, one call):
-#   python benchmarks/pack_bench.py --env FetchPush --num-envs 200 --backend mjx --rounds 2 \
-#     --methods uniform,per,her,her+per,semantic-per,vlm-rb,oracle-cf,geometric-cf
-#   python benchmarks/pack_bench.py --env FetchPush --num-envs 200 --backend mjx --rounds 2 --methods her
-# (target: the pack's learning round <= 1.5x the `her` run's), then the same with --backend warp.
+# members of one vmapped learner: one update scan per vector step instead of eight
+# (mjx_vcf/program/group.py). On the H200 that costs 0.59 of a cell's round per cell, not the
+# ~1/8 hoped for: 24 members' SAC updates are not launch-bound, and the pack's round also holds
+# the two counterfactual members' verifier rollouts. On a GPU the members equal their single runs
+# to float rounding, not bit for bit (benchmarks/results/h200_2026-12-24_1155utc/reduction_width_nvidia_h200.json).
 #
 # A checkpoint holds each seed's replay buffer (too large to carry between hosts), so a pack must
 # finish on the host that started it; each call stops at a checkpointed round boundary before its
@@ -56,8 +56,9 @@ methods: [uniform, per, her, her+per, semantic-per, vlm-rb, oracle-cf, geometric
 seeds: [42, 123, 999]
 total_steps: 500k
 # MuJoCo Warp stepped FetchPush 10.3x faster than MJX-JAX at batch 1,536 on an H200 (2026-12-24,
-# benchmarks/results/h200_2026-12-24/); kept at mjx here until a training run on warp is measured
-# on a GPU (a changed backend is another config hash: the cells would train afresh).
+# benchmarks/results/h200_2026-12-24/) and trained this file's pack 2.5x faster per round; kept at
+# mjx here until a whole learning run on warp (gpu_session.sh pushwarp) shows it learns as MJX does
+# (a changed backend is another config hash: the cells would train afresh).
 backend: mjx
 num_envs: 200
 overrides:
