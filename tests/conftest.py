@@ -91,6 +91,7 @@ SLOW_TESTS = frozenset(
         "tests/reliability/test_vlm_outcomes.py::test_calls_that_time_out_at_the_end_are_counted_as_timeouts",
         "tests/reliability/test_vlm_outcomes.py::test_a_spent_budget_is_its_own_outcome_in_the_run_summary",
         "tests/reliability/test_run_dir.py::test_overwrite_replaces_the_old_run_entirely",
+        "tests/reliability/test_cli_without_jax.py::test_a_run_without_a_vlm_trains_without_the_vlm_sdk",
     }
 )
 """Whole-run tests in files whose other tests are quick (node ids without parameters)."""
