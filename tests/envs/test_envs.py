@@ -38,6 +38,12 @@ def test_mujoco_backend_jit_vmap(make_env, task):
     np.testing.assert_array_equal(np.asarray(state.info["is_success"]), (d < 0.05).astype(np.float32))
 
 
+MJX_COMPILE = {"xla_backend_optimization_level": 0}
+"""LLVM -O0 for the MJX programs here: FetchPush's reset and step compiled in 23.4 s against 30.7 s
+at the test processes' -O1 (2-core CPU, 2026-12-24); the comparison's millimetre bound is far
+above anything the optimisation level changes in float32 rounding."""
+
+
 @pytest.mark.mjx
 @pytest.mark.parametrize("task", TASKS)
 def test_mjx_backend_jit_vmap_matches_c_backend(make_env, task):
@@ -48,14 +54,14 @@ def test_mjx_backend_jit_vmap_matches_c_backend(make_env, task):
     keys = jax.random.split(jax.random.key(7), 2)
     actions = jnp.array([[0.5, -0.3, 0.2, 1.0], [-0.4, 0.6, -0.5, -1.0]], jnp.float32)
 
-    def run(env):
-        s = jax.jit(jax.vmap(env.reset))(keys)
-        step = jax.jit(jax.vmap(env.step))
+    def run(env, options=None):
+        s = jax.jit(jax.vmap(env.reset)).lower(keys).compile(compiler_options=options)(keys)
+        step = jax.jit(jax.vmap(env.step)).lower(s, actions).compile(compiler_options=options)
         for _ in range(2):
             s = step(s, actions)
         return s
 
-    sm, sc = run(mjx_env), run(c_env)
+    sm, sc = run(mjx_env, MJX_COMPILE), run(c_env)
     np.testing.assert_allclose(
         np.asarray(sm.obs["desired_goal"]), np.asarray(sc.obs["desired_goal"]), atol=1e-6
     )
