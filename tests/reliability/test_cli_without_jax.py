@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -22,14 +23,31 @@ HEAVY = ("jax", "jaxlib", "mujoco", "flax")
 
 CHILD = """
 import json, runpy, sys
+for m in BLOCKED:
+    sys.modules[m] = None  # any import of it now raises ImportError
+
+
+def unimportable(name):
+    try:
+        __import__(name)
+    except ImportError:
+        return True
+    return False
+
+
+blocked = [m for m in BLOCKED if unimportable(m)]
 sys.argv = ["mjx-vcf", *json.loads(sys.argv[1])]
 try:
     runpy.run_module("mjx_vcf", run_name="__main__", alter_sys=True)
     code = 0
 except SystemExit as e:
     code = e.code
-print(json.dumps({"rc": code, "heavy": [m for m in HEAVY if m in sys.modules]}))
+loaded = [m for m in WATCH if sys.modules.get(m) is not None]
+print(json.dumps({"rc": code, "blocked": blocked, "loaded": loaded}))
 """
+"""``python -m mjx_vcf ARGV`` with the modules ``BLOCKED`` made unimportable; it reports its exit
+status, which of ``BLOCKED`` it could not import before the run (all of them, or blocking failed)
+and which of ``WATCH`` it imported."""
 
 CASES = {
     "--help": (["--help"], 0),
@@ -42,16 +60,25 @@ CASES = {
 }
 
 
-def _child(argv: list[str]) -> tuple[dict, str]:
-    code = f"HEAVY = {HEAVY!r}\n{CHILD}"
+def _child(
+    argv: list[str],
+    watch: tuple[str, ...] = HEAVY,
+    blocked: tuple[str, ...] = (),
+    env: dict[str, str] | None = None,
+    timeout: float = 120,
+    cwd: Path | None = None,
+) -> tuple[dict, str]:
+    """Run :data:`CHILD` (``env``: :func:`child_env` unless given); its report and its stderr."""
+    code = f"BLOCKED = {blocked!r}\nWATCH = {watch!r}\n{CHILD}"
     proc = subprocess.run(
         [sys.executable, "-c", code, json.dumps(argv)],
-        env=child_env(),
+        env=child_env() if env is None else env,
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=timeout,
+        cwd=cwd,
     )
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(proc.stdout.strip().splitlines()[-1]), proc.stderr
 
 
@@ -60,7 +87,7 @@ def test_cli_answers_without_importing_jax(case):
     argv, rc = CASES[case]
     report, stderr = _child(argv)
     assert report["rc"] == rc, stderr
-    assert report["heavy"] == [], f"{case} imported {report['heavy']}"
+    assert report["loaded"] == [], f"{case} imported {report['loaded']}"
     if rc == 2:
         lines = stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("mjx-vcf: error: "), stderr
@@ -98,45 +125,15 @@ def test_config_modules_import_no_jax():
 
 VLM_SDK = ("anthropic", "httpx2", "httpcore2")
 
-WITHOUT_SDK = """
-import json, runpy, sys
-for m in SDK:
-    sys.modules[m] = None  # any import of it now raises ImportError
-try:
-    import anthropic
-    blocked = False
-except ImportError:
-    blocked = True
-sys.argv = ["mjx-vcf", *json.loads(sys.argv[1])]
-try:
-    runpy.run_module("mjx_vcf", run_name="__main__", alter_sys=True)
-    code = 0
-except SystemExit as e:
-    code = e.code
-loaded = sorted(m for m in sys.modules if m.split(".")[0] in SDK and sys.modules[m] is not None)
-print(json.dumps({"rc": code, "blocked": blocked, "loaded": loaded}))
-"""
-
 
 def test_a_run_without_a_vlm_trains_without_the_vlm_sdk(tmp_path):
     run_dir = tmp_path / "run"
     write_run_config(run_dir, rel_config(run_dir, total_steps=400))
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-c",
-            f"SDK = {VLM_SDK!r}\n{WITHOUT_SDK}",
-            json.dumps(["train", "--resume", str(run_dir)]),
-        ],
-        env=child_env(**FAST_COMPILE),
-        capture_output=True,
-        text=True,
-        timeout=240,
-        cwd=tmp_path,
+    argv = ["train", "--resume", str(run_dir)]
+    report, stderr = _child(
+        argv, watch=VLM_SDK, blocked=VLM_SDK, env=child_env(**FAST_COMPILE), timeout=240, cwd=tmp_path
     )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    report = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert report["blocked"], "the child could still import the SDK"
-    assert report["rc"] == 0, proc.stderr[-3000:]
+    assert report["blocked"] == list(VLM_SDK), "the child could still import the SDK"
+    assert report["rc"] == 0, stderr[-3000:]
     assert report["loaded"] == []
     assert json.loads((run_dir / "summary.json").read_text())["env_steps_per_seed"] == 400
